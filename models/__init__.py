@@ -1,0 +1,3 @@
+"""emqa models."""
+
+__all__: list[str] = []

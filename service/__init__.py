@@ -1,0 +1,3 @@
+"""emqa service."""
+
+__all__: list[str] = []

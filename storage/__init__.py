@@ -1,0 +1,3 @@
+"""emqa storage."""
+
+__all__: list[str] = []

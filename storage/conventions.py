@@ -1,0 +1,159 @@
+"""The conventions every part of emqa shares, written once.
+
+Frames and units
+----------------
+- **World frame**: right-handed, metres, **z up** (REP 103); the floor is the plane z = 0 in the
+  synthetic world. A recording may declare y-up in its metadata; readers convert it to z-up.
+- **Camera optical frame** (OpenCV): x right, y down, z forward, metres.
+- **Pose**: ``c2w``, a 4x4 float64 matrix taking camera-optical-frame points to world points
+  (``p_world = c2w @ p_cam``). In MCAP it is a foxglove.FrameTransform with parent ``world`` and
+  child ``camera``.
+- **Intrinsics**: pinhole ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels, as OpenCV:
+  the centre of pixel (u, v) is at continuous coordinate (u, v), so a centred principal point is
+  cx = (W - 1) / 2.
+- **Depth**: ``depth_m`` float32 metres along the optical axis (z, not ray length); 0 = invalid.
+  On the wire: ``16UC1`` millimetres or ``32FC1`` metres.
+- **Top-down map**: cells of ``cell_m`` (default 0.02 m). ``origin_x, origin_y`` are the world x, y
+  of the outer corner of cell (0, 0). **Rows run along world +y, columns along world +x**:
+  cell (row, col) covers x in [origin_x + col*cell_m, origin_x + (col+1)*cell_m) and y likewise with
+  row. An image of the map drawn with row 0 at the top therefore shows the world mirrored in y;
+  ``map_to_image`` flips it for display (north up).
+- **Classes**: 0 = void, then the 12 categories of the paper in ``CATEGORIES`` order (ids 1..12).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+__all__ = [
+    "CATEGORIES",
+    "CELL_M",
+    "NUM_CLASSES",
+    "VOID",
+    "Intrinsics",
+    "MapGeometry",
+    "backproject",
+    "category_id",
+    "map_to_image",
+]
+
+VOID = 0
+CATEGORIES: tuple[str, ...] = (
+    "shelving",
+    "drawers",
+    "bed",
+    "cushion",
+    "fireplace",
+    "sofa",
+    "table",
+    "chair",
+    "cabinet",
+    "plant",
+    "counter",
+    "sink",
+)
+NUM_CLASSES = len(CATEGORIES) + 1  # void + 12
+CELL_M = 0.02
+
+
+def category_id(name: str) -> int:
+    """Class id (1..12) of a category name; raises KeyError for an unknown one."""
+    try:
+        return CATEGORIES.index(name) + 1
+    except ValueError:
+        raise KeyError(f"unknown category {name!r}; known: {', '.join(CATEGORIES)}") from None
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels for an image of ``width`` x ``height``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @classmethod
+    def from_hfov(cls, width: int, height: int, hfov_deg: float = 90.0) -> Intrinsics:
+        """Square pixels, centred principal point, the given horizontal field of view."""
+        f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls(f, f, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the usual name
+        """(3, 3) float64 camera matrix."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], np.float64)
+
+    def scaled(self, width: int, height: int) -> Intrinsics:
+        """The same camera at another resolution."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+            width,
+            height,
+        )
+
+
+@dataclass(frozen=True)
+class MapGeometry:
+    """Placement of a top-down grid in the world (see the module docstring)."""
+
+    origin_x: float
+    origin_y: float
+    cell_m: float
+    rows: int
+    cols: int
+
+    def cells_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Integer (row, col) of world points; may fall outside the grid."""
+        col = np.floor((np.asarray(x) - self.origin_x) / self.cell_m).astype(np.int64)
+        row = np.floor((np.asarray(y) - self.origin_y) / self.cell_m).astype(np.int64)
+        return row, col
+
+    def inside(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        return (row >= 0) & (row < self.rows) & (col >= 0) & (col < self.cols)
+
+    def cell_centre(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World (x, y) of cell centres."""
+        x = self.origin_x + (np.asarray(col) + 0.5) * self.cell_m
+        y = self.origin_y + (np.asarray(row) + 0.5) * self.cell_m
+        return x, y
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def covering(cls, xmin: float, ymin: float, xmax: float, ymax: float,
+                 cell_m: float = CELL_M) -> MapGeometry:
+        """The smallest grid of ``cell_m`` cells covering a world rectangle."""
+        cols = int(math.ceil((xmax - xmin) / cell_m))
+        rows = int(math.ceil((ymax - ymin) / cell_m))
+        return cls(float(xmin), float(ymin), float(cell_m), rows, cols)
+
+
+def backproject(depth_m: np.ndarray, intr: Intrinsics, c2w: np.ndarray) -> np.ndarray:
+    """World points of every pixel.
+
+    depth_m: (H, W) float32 metres (0 = invalid); c2w: (4, 4).
+    Returns (H, W, 3) float64 world points (invalid pixels give the camera centre's ray at z=0).
+    """
+    h, w = depth_m.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    z = depth_m.astype(np.float64)
+    x = (u - intr.cx) / intr.fx * z
+    y = (v - intr.cy) / intr.fy * z
+    pts = np.stack([x, y, z], axis=-1)  # (H, W, 3) in the optical frame
+    return pts @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def map_to_image(grid: np.ndarray) -> np.ndarray:
+    """A (rows, cols, ...) map as an image with world +y up (rows flipped)."""
+    return np.ascontiguousarray(grid[::-1])
