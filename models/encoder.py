@@ -1,0 +1,173 @@
+"""RedNet-style RGB-D encoder-decoder: egocentric segmentation logits and per-pixel features.
+
+As RedNet (Jiang et al. 2018), RGB and depth each get their own stem and the two are fused by
+addition; unlike RedNet, one shared ResNet trunk follows the fused stem (RedNet runs two full
+ResNet-34 branches), and the decoder is light: bilinear upsampling, an additive skip from each
+encoder level and one 3x3 conv per level. The default widths (half a ResNet-18's, one BasicBlock
+per stage) cost ~1.3 GFLOP for a 240x320 frame (docs/models.md has the measured speeds).
+
+Shapes: ``rgb (B, 3, H, W)`` float in [0, 1], ``depth_m (B, 1, H, W)`` metres (0 = invalid) ->
+``seg_logits (B, 13, H, W)`` and ``feats (B, feat_dim, H/s, W/s)`` for ``s = out_stride``
+(rounded up: ``ceil(H/s)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models._checkpoint import Checkpointable
+from storage.conventions import NUM_CLASSES
+
+__all__ = ["BasicBlock", "EncoderConfig", "RGBDEncoder"]
+
+_RGB_MEAN = (0.485, 0.456, 0.406)
+_RGB_STD = (0.229, 0.224, 0.225)
+_DEPTH_MEAN_M = 2.0
+_DEPTH_STD_M = 1.5
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Widths and depths of `RGBDEncoder`.
+
+    widths: channels of the four ResNet stages (strides 4, 8, 16, 32).
+    blocks: BasicBlocks per stage.
+    stem_width: channels of the two stems (stride 2).
+    feat_dim: channels of the feature map handed to the projection.
+    out_stride: 1, 2 or 4: resolution of the feature map relative to the input.
+    """
+
+    widths: tuple[int, int, int, int] = (32, 64, 128, 256)
+    blocks: tuple[int, int, int, int] = (1, 1, 1, 1)
+    stem_width: int = 32
+    feat_dim: int = 64
+    out_stride: int = 2
+    num_classes: int = NUM_CLASSES
+
+    def __post_init__(self) -> None:
+        if self.out_stride not in (1, 2, 4):
+            raise ValueError(f"out_stride must be 1, 2 or 4, not {self.out_stride}")
+        if len(self.widths) != 4 or len(self.blocks) != 4:
+            raise ValueError(f"need four stages, got widths={self.widths} blocks={self.blocks}")
+
+
+def _conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride, k // 2, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class BasicBlock(nn.Module):
+    """ResNet BasicBlock: two 3x3 convs with BN and an identity (or 1x1 strided) shortcut."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or cin != cout:
+            self.shortcut = nn.Sequential(
+                nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, cin, H, W) -> (B, cout, H/stride, W/stride)."""
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + self.shortcut(x), inplace=True)
+
+
+def _stage(cin: int, cout: int, n: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(
+        BasicBlock(cin, cout, stride), *(BasicBlock(cout, cout) for _ in range(n - 1))
+    )
+
+
+class _Up(nn.Module):
+    """Decoder level: 1x1 to the skip's width, bilinear upsample to its size, add, 3x3 conv."""
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__()
+        self.reduce = nn.Conv2d(cin, cout, 1, bias=False)
+        self.fuse = _conv_bn_relu(cout, cout)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        """x: (B, cin, h, w), skip: (B, cout, H, W) -> (B, cout, H, W)."""
+        x = F.interpolate(
+            self.reduce(x), size=skip.shape[-2:], mode="bilinear", align_corners=False
+        )
+        return self.fuse(x + skip)
+
+
+class RGBDEncoder(nn.Module, Checkpointable):
+    """RGB-D encoder-decoder giving segmentation logits and a feature map (see module doc)."""
+
+    config_class = EncoderConfig
+
+    def __init__(self, config: EncoderConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or EncoderConfig()
+        w, s = cfg.widths, cfg.stem_width
+        self.rgb_stem = _conv_bn_relu(3, s, 7, 2)
+        self.depth_stem = _conv_bn_relu(1, s, 7, 2)
+        self.pool = nn.MaxPool2d(3, 2, 1)
+        self.layer1 = _stage(s, w[0], cfg.blocks[0], 1)
+        self.layer2 = _stage(w[0], w[1], cfg.blocks[1], 2)
+        self.layer3 = _stage(w[1], w[2], cfg.blocks[2], 2)
+        self.layer4 = _stage(w[2], w[3], cfg.blocks[3], 2)
+        self.up3 = _Up(w[3], w[2])
+        self.up2 = _Up(w[2], w[1])
+        self.up1 = _Up(w[1], w[0])
+        self.to_feat = _conv_bn_relu(w[0], cfg.feat_dim)
+        # Stride 4 -> out_stride: 2x2 transposed convs, with a 1x1 skip from the stride-2 stem.
+        n_up = {4: 0, 2: 1, 1: 2}[cfg.out_stride]
+        self.upsample = nn.ModuleList(
+            nn.Sequential(
+                nn.ConvTranspose2d(cfg.feat_dim, cfg.feat_dim, 2, 2, bias=False),
+                nn.BatchNorm2d(cfg.feat_dim),
+                nn.ReLU(inplace=True),
+            )
+            for _ in range(n_up)
+        )
+        self.stem_skip = nn.Conv2d(s, cfg.feat_dim, 1) if n_up else None
+        self.classifier = nn.Conv2d(cfg.feat_dim, cfg.num_classes, 1)
+        self.register_buffer("rgb_mean", torch.tensor(_RGB_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("rgb_std", torch.tensor(_RGB_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(
+        self, rgb: torch.Tensor, depth_m: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """rgb: (B, 3, H, W) in [0, 1], depth_m: (B, 1, H, W) metres ->
+        (seg_logits (B, num_classes, H, W), feats (B, feat_dim, ceil(H/s), ceil(W/s)))."""
+        if rgb.shape[-2:] != depth_m.shape[-2:]:
+            raise ValueError(
+                f"rgb {tuple(rgb.shape)} and depth {tuple(depth_m.shape)} differ in size"
+            )
+        x_rgb = (rgb - self.rgb_mean) / self.rgb_std
+        x_d = (depth_m - _DEPTH_MEAN_M) / _DEPTH_STD_M
+        stem = self.rgb_stem(x_rgb) + self.depth_stem(x_d)  # (B, s, H/2, W/2): RedNet's fusion
+        e1 = self.layer1(self.pool(stem))  # (B, w0, H/4, W/4)
+        e2 = self.layer2(e1)  # (B, w1, H/8, W/8)
+        e3 = self.layer3(e2)  # (B, w2, H/16, W/16)
+        e4 = self.layer4(e3)  # (B, w3, H/32, W/32)
+        d = self.up1(self.up2(self.up3(e4, e3), e2), e1)  # (B, w0, H/4, W/4)
+        feats = self.to_feat(d)  # (B, feat_dim, H/4, W/4)
+        for i, up in enumerate(self.upsample):
+            feats = up(feats)  # doubles H and W
+            if i == 0 and self.stem_skip is not None:
+                feats = feats[..., : stem.shape[-2], : stem.shape[-1]] + self.stem_skip(stem)
+        h = -(-rgb.shape[-2] // self.config.out_stride)
+        w = -(-rgb.shape[-1] // self.config.out_stride)
+        feats = feats[..., :h, :w]  # (B, feat_dim, ceil(H/s), ceil(W/s))
+        logits = F.interpolate(
+            self.classifier(feats), size=rgb.shape[-2:], mode="bilinear", align_corners=False
+        )  # (B, num_classes, H, W)
+        return logits, feats

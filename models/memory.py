@@ -1,0 +1,231 @@
+"""SMNet scene memory: a grid of per-cell GRU states, updated where a frame lands, and its decoder.
+
+`SceneMemory` is the state of one tour: the map geometry, the memory ``features (rows*cols, C)``
+(HWC: gathering the touched cells' rows is what an update does, and rows of an HWC tensor are
+contiguous), the OR-accumulated ``observed (rows*cols,)`` mask and the `TemporalState`. The map
+grows with the tour (`SceneMemory.grow_to_include`) by whole blocks of cells, on the lattice of
+the existing cells, so a cell keeps its world position and contents.
+
+`SceneMemoryModel` holds the learnt parts: one ``GRUCell(feat_dim -> mem_dim)`` shared by every
+cell, weights U(-0.01, 0.01) as SMNet, updating only the cells a frame observed (the winning
+pixel's feature is the input, the cell's memory the hidden state), and SMNet's top-down decoder
+(a 7x7 conv then 3x3 convs with BN + ReLU, 1x1 to the 13 classes), slimmed by default.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, safe_open, save_file
+from torch import nn
+
+from models._checkpoint import Checkpointable
+from models.projection import Projection
+from models.temporal import N_SEGMENTS, TemporalState
+from storage.conventions import CELL_M, NUM_CLASSES, MapGeometry
+
+__all__ = ["GROW_BLOCK_CELLS", "MemoryConfig", "SceneMemory", "SceneMemoryModel"]
+
+GROW_BLOCK_CELLS = 50  # 1 m at 0.02 m cells
+
+
+def _regrid(x: torch.Tensor, old: MapGeometry, new: MapGeometry, r0: int, c0: int) -> torch.Tensor:
+    """Copy a per-cell tensor (old.rows*old.cols, ...) into a zeroed (new.rows*new.cols, ...) one,
+    old cell (r, c) landing at (r + r0, c + c0)."""
+    out = x.new_zeros((new.rows, new.cols, *x.shape[1:]))  # (R, C, ...)
+    out[r0 : r0 + old.rows, c0 : c0 + old.cols] = x.reshape(old.rows, old.cols, *x.shape[1:])
+    return out.reshape(new.rows * new.cols, *x.shape[1:])  # (R*C, ...) flat cells
+
+
+def _grown_axis(lo_cell: int, hi_cell: int, n: int, block: int) -> tuple[int, int]:
+    """New (first cell, count) along one axis, relative to the old first cell, covering the old
+    cells [0, n) and [lo_cell, hi_cell], padding by whole blocks."""
+    if n == 0:
+        first = math.floor(lo_cell / block) * block
+        return first, math.ceil((hi_cell + 1 - first) / block) * block
+    first = 0 if lo_cell >= 0 else math.floor(lo_cell / block) * block
+    end = n if hi_cell < n else n + math.ceil((hi_cell + 1 - n) / block) * block
+    return first, end - first
+
+
+@dataclass
+class SceneMemory:
+    """The memory of one tour (see the module docstring).
+
+    geom: the grid; features: (rows*cols, C) float32, zero where never observed; observed:
+    (rows*cols,) bool; temporal: per-cell time bins (`TemporalState`).
+    """
+
+    geom: MapGeometry
+    features: torch.Tensor
+    observed: torch.Tensor
+    temporal: TemporalState
+
+    @classmethod
+    def create(
+        cls,
+        mem_dim: int,
+        geom: MapGeometry | None = None,
+        n_bins: int = 256,
+        device: str | torch.device = "cpu",
+    ) -> SceneMemory:
+        """An empty memory; without ``geom`` a 0 x 0 map on the lattice of world (0, 0)."""
+        geom = geom or MapGeometry(0.0, 0.0, CELL_M, 0, 0)
+        n = geom.rows * geom.cols
+        return cls(
+            geom,
+            torch.zeros(n, mem_dim, device=device),
+            torch.zeros(n, dtype=torch.bool, device=device),
+            TemporalState.empty(n, n_bins, device),
+        )
+
+    @property
+    def n_frames(self) -> int:
+        return self.temporal.n_frames
+
+    @property
+    def mem_dim(self) -> int:
+        return self.features.shape[1]
+
+    def grow_to_include(
+        self,
+        xmin: float,
+        ymin: float,
+        xmax: float,
+        ymax: float,
+        block_cells: int = GROW_BLOCK_CELLS,
+    ) -> bool:
+        """Grow the map (by whole ``block_cells`` blocks) to cover a world rectangle; True if it
+        grew. Existing cells keep their world position and contents; new cells are empty."""
+        g = self.geom
+        c_lo = math.floor((xmin - g.origin_x) / g.cell_m)
+        c_hi = math.floor((xmax - g.origin_x) / g.cell_m)
+        r_lo = math.floor((ymin - g.origin_y) / g.cell_m)
+        r_hi = math.floor((ymax - g.origin_y) / g.cell_m)
+        empty = g.rows == 0 or g.cols == 0
+        c0, cols = _grown_axis(c_lo, c_hi, 0 if empty else g.cols, block_cells)
+        r0, rows = _grown_axis(r_lo, r_hi, 0 if empty else g.rows, block_cells)
+        if (c0, cols, r0, rows) == (0, g.cols, 0, g.rows):
+            return False
+        new = replace(
+            g, origin_x=g.origin_x + c0 * g.cell_m, origin_y=g.origin_y + r0 * g.cell_m,
+            rows=rows, cols=cols,
+        )  # fmt: skip
+        old = replace(g, rows=0, cols=0) if empty else g
+        self.features = _regrid(self.features, old, new, -r0, -c0)
+        self.observed = _regrid(self.observed, old, new, -r0, -c0)
+        self.temporal.bits = _regrid(self.temporal.bits, old, new, -r0, -c0)
+        self.geom = new
+        return True
+
+    def record(self, proj: Projection, features: torch.Tensor) -> None:
+        """Take the features after an update by ``proj`` and mark its cells observed."""
+        self.features = features
+        self.observed[proj.cell] = True
+        self.temporal.add_frames(proj.frame, proj.cell, proj.n_frames)
+
+    def feature_map(self) -> torch.Tensor:
+        """(1, C, rows, cols) memory features as an image for the convolutional heads."""
+        g = self.geom
+        return self.features.reshape(1, g.rows, g.cols, -1).permute(0, 3, 1, 2)  # (1, C, R, Cc)
+
+    def temporal_map(self, n_segments: int = N_SEGMENTS) -> torch.Tensor:
+        """(1, n_segments, rows, cols) float multi-hot of the segments each cell was seen in."""
+        g = self.geom
+        seg = self.temporal.segments(n_segments).to(self.features.dtype)  # (R*Cc, S)
+        return seg.reshape(1, g.rows, g.cols, n_segments).permute(0, 3, 1, 2)  # (1, S, R, Cc)
+
+    def observed_map(self) -> torch.Tensor:
+        """(rows, cols) bool."""
+        return self.observed.reshape(self.geom.rows, self.geom.cols)  # (R, Cc)
+
+    def save(self, path: str | Path) -> None:
+        """Write to safetensors; `load` gives back bit-identical tensors."""
+        tensors = {
+            "features": self.features.detach().contiguous().cpu(),
+            "observed": self.observed.contiguous().cpu(),
+            "temporal_bits": self.temporal.bits.contiguous().cpu(),
+        }
+        meta = {
+            "geom": json.dumps(self.geom.to_dict()),
+            "temporal_shift": str(self.temporal.shift),
+            "n_frames": str(self.temporal.n_frames),
+        }
+        save_file(tensors, str(path), metadata=meta)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> SceneMemory:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        t = load_file(str(path), device=str(device))
+        temporal = TemporalState(
+            t["temporal_bits"], int(meta["temporal_shift"]), int(meta["n_frames"])
+        )
+        return cls(MapGeometry(**json.loads(meta["geom"])), t["features"], t["observed"], temporal)
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """feat_dim: egocentric feature channels in; mem_dim: memory channels; decoder_widths: the
+    decoder's conv widths (SMNet: 128, 64, 48, 48), the first with a ``first_kernel`` kernel."""
+
+    feat_dim: int = 64
+    mem_dim: int = 64
+    decoder_widths: tuple[int, ...] = (64, 48, 48)
+    first_kernel: int = 7
+    num_classes: int = NUM_CLASSES
+
+
+class SceneMemoryModel(nn.Module, Checkpointable):
+    """Shared per-cell GRU update and the top-down semantic decoder (see the module docstring)."""
+
+    config_class = MemoryConfig
+
+    def __init__(self, config: MemoryConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or MemoryConfig()
+        self.gru = nn.GRUCell(cfg.feat_dim, cfg.mem_dim)
+        for p in self.gru.parameters():
+            nn.init.uniform_(p, -0.01, 0.01)
+        layers: list[nn.Module] = []
+        cin = cfg.mem_dim
+        for i, w in enumerate(cfg.decoder_widths):
+            k = cfg.first_kernel if i == 0 else 3
+            layers += [
+                nn.Conv2d(cin, w, k, 1, k // 2, bias=False),
+                nn.BatchNorm2d(w),
+                nn.ReLU(True),
+            ]
+            cin = w
+        layers.append(nn.Conv2d(cin, cfg.num_classes, 1))
+        self.decoder = nn.Sequential(*layers)
+
+    def update(self, features: torch.Tensor, proj: Projection) -> torch.Tensor:
+        """Run the GRU on each frame's observed cells in frame order.
+
+        features: (n_cells, mem_dim) memory; proj: a `Projection` of ``feat_dim`` features.
+        Returns the new (n_cells, mem_dim) memory; unobserved cells unchanged. Out of place
+        (differentiable) when grad is enabled, in place otherwise.
+        """
+        bounds = proj.frame_bounds().tolist()
+        inplace = not torch.is_grad_enabled()
+        x_all = proj.feats.to(features.dtype)
+        for i in range(proj.n_frames):
+            lo, hi = bounds[i], bounds[i + 1]
+            if lo == hi:
+                continue
+            cells = proj.cell[lo:hi]
+            h = self.gru(x_all[lo:hi], features[cells])  # (n, mem_dim)
+            if inplace:
+                features.index_copy_(0, cells, h)
+            else:
+                features = features.index_copy(0, cells, h)
+        return features
+
+    def decode(self, memory_map: torch.Tensor) -> torch.Tensor:
+        """memory_map: (B, mem_dim, H, W) -> top-down class logits (B, num_classes, H, W)."""
+        return self.decoder(memory_map)

@@ -1,0 +1,184 @@
+"""Egocentric features to top-down cells: lift with depth, move to the world, z-buffer from above.
+
+For each frame: pixels of the feature map are lifted with the depth sampled at the feature
+resolution and the intrinsics scaled to it (`storage.conventions.Intrinsics.scaled`), moved to the
+world with ``c2w`` and binned into the cells of a `MapGeometry` (rows along world +y, columns along
++x). Dropped: invalid depth (<= 0, NaN, inf, beyond ``max_depth_m``), cells outside the map and
+points more than ``max_above_camera_m`` (0.5 m, as SMNet) above the camera. Per frame and cell the
+pixel with the highest world z wins (a z-buffer seen from above); ties go to the lowest pixel
+index (row-major), so the result is deterministic.
+
+Geometry is computed in float64 (as `storage.conventions.backproject`), features keep their dtype.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from storage.conventions import Intrinsics, MapGeometry
+
+__all__ = [
+    "MAX_ABOVE_CAMERA_M",
+    "Projection",
+    "downsample_depth",
+    "frame_points",
+    "project",
+    "valid_extent",
+]
+
+MAX_ABOVE_CAMERA_M = 0.5
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Winning pixels of a batch of frames, sorted by (frame, cell); one row per observed cell.
+
+    frame: (N,) int64 frame index within the batch; cell: (N,) int64 flat cell ``row*cols+col``;
+    feats: (N, C) features of the winning pixels; height_m: (N,) float64 their world z;
+    pixel: (N,) int64 flat index ``v*w+u`` of the winning pixel in the feature-resolution image.
+    """
+
+    frame: torch.Tensor
+    cell: torch.Tensor
+    feats: torch.Tensor
+    height_m: torch.Tensor
+    pixel: torch.Tensor
+    n_frames: int
+
+    def for_frame(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(cells (n,), feats (n, C)) of frame ``i``."""
+        lo, hi = self.frame_bounds()[i : i + 2].tolist()
+        return self.cell[lo:hi], self.feats[lo:hi]
+
+    def frame_bounds(self) -> torch.Tensor:
+        """(n_frames + 1,) offsets: frame i's rows are ``[b[i], b[i+1])``."""
+        counts = torch.bincount(self.frame, minlength=self.n_frames)
+        return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+
+
+def downsample_depth(depth_m: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Depth at a lower resolution by an integer factor: the nearest valid depth in each block.
+
+    depth_m: (B, 1, H, W) metres, 0 = invalid -> (B, 1, height, width); H = f*height, W = f*width.
+    The minimum valid depth of each f x f block (0 if none is valid): averaging would invent
+    "flying" points between a foreground edge and the background behind it.
+    """
+    h, w = depth_m.shape[-2:]
+    if (h, w) == (height, width):
+        return depth_m
+    f = h // height
+    if f * height != h or f * width != w:
+        raise ValueError(f"depth {h}x{w} is not an integer multiple of features {height}x{width}")
+    d = torch.where(torch.isfinite(depth_m) & (depth_m > 0), depth_m, torch.inf)
+    d = -F.max_pool2d(-d, f)  # (B, 1, height, width): min over each f x f block
+    return torch.where(torch.isfinite(d), d, torch.zeros_like(d))
+
+
+def frame_points(depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor) -> torch.Tensor:
+    """World points of every pixel, float64.
+
+    depth_m: (B, 1, h, w) metres at the resolution ``intr`` describes; c2w: (B, 4, 4) or (4, 4).
+    Returns (B, h*w, 3) world points, pixels in row-major order.
+    """
+    b, _, h, w = depth_m.shape
+    if (intr.width, intr.height) != (w, h):
+        raise ValueError(f"intrinsics are for {intr.width}x{intr.height}, depth is {w}x{h}")
+    dev = depth_m.device
+    c2w = torch.as_tensor(c2w, dtype=torch.float64, device=dev).expand(b, 4, 4)
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64, device=dev),
+        torch.arange(w, dtype=torch.float64, device=dev),
+        indexing="ij",
+    )
+    z = depth_m.reshape(b, h * w).to(torch.float64)  # (B, h*w)
+    x = ((u.reshape(-1) - intr.cx) / intr.fx) * z
+    y = ((v.reshape(-1) - intr.cy) / intr.fy) * z
+    pts = torch.stack([x, y, z], dim=-1)  # (B, h*w, 3) optical frame
+    return pts @ c2w[:, :3, :3].transpose(1, 2) + c2w[:, None, :3, 3]  # (B, h*w, 3) world
+
+
+def _valid(
+    depth: torch.Tensor,
+    pts: torch.Tensor,
+    c2w: torch.Tensor,
+    max_depth_m: float | None,
+    max_above_camera_m: float,
+) -> torch.Tensor:
+    """(B, h*w) bool: valid depth, within range, not too far above the camera."""
+    b = depth.shape[0]
+    d = depth.reshape(b, -1)  # (B, h*w)
+    ok = torch.isfinite(d) & (d > 0)
+    if max_depth_m is not None:
+        ok &= d <= max_depth_m
+    cam_z = torch.as_tensor(c2w, dtype=torch.float64, device=depth.device).expand(b, 4, 4)[:, 2, 3]
+    return ok & (pts[..., 2] <= cam_z[:, None] + max_above_camera_m)
+
+
+def valid_extent(
+    depth_m: torch.Tensor,
+    intr: Intrinsics,
+    c2w: torch.Tensor,
+    max_depth_m: float | None = None,
+    max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
+) -> tuple[float, float, float, float] | None:
+    """World ``(xmin, ymin, xmax, ymax)`` of the points `project` would keep in an unbounded map,
+    or None if there are none. depth_m: (B, 1, h, w) at ``intr``'s resolution; c2w (B, 4, 4)."""
+    pts = frame_points(depth_m, intr, c2w)  # (B, h*w, 3)
+    ok = _valid(depth_m, pts, c2w, max_depth_m, max_above_camera_m)
+    if not bool(ok.any()):
+        return None
+    xy = pts[..., :2][ok]  # (n, 2)
+    lo, hi = xy.min(0).values.tolist(), xy.max(0).values.tolist()
+    return lo[0], lo[1], hi[0], hi[1]
+
+
+def project(
+    feats: torch.Tensor,
+    depth_m: torch.Tensor,
+    intr: Intrinsics,
+    c2w: torch.Tensor | np.ndarray,
+    geom: MapGeometry,
+    max_depth_m: float | None = None,
+    max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
+) -> Projection:
+    """Project a batch of feature maps onto the map's cells, highest point winning per cell.
+
+    feats: (B, C, h, w); depth_m: (B, 1, H, W) metres at the full resolution ``intr`` describes,
+    H, W integer multiples of h, w (sampled down with `downsample_depth`); c2w: (B, 4, 4) or
+    (4, 4) camera-to-world. Returns a `Projection` sorted by (frame, cell).
+    """
+    b, c, h, w = feats.shape
+    depth = downsample_depth(depth_m, h, w)  # (B, 1, h, w)
+    intr_f = intr if (intr.width, intr.height) == (w, h) else intr.scaled(w, h)
+    c2w_t = torch.as_tensor(c2w, dtype=torch.float64, device=feats.device)
+    pts = frame_points(depth, intr_f, c2w_t)  # (B, h*w, 3)
+    ok = _valid(depth, pts, c2w_t, max_depth_m, max_above_camera_m)  # (B, h*w)
+    col = torch.floor((pts[..., 0] - geom.origin_x) / geom.cell_m)
+    row = torch.floor((pts[..., 1] - geom.origin_y) / geom.cell_m)
+    ok &= (row >= 0) & (row < geom.rows) & (col >= 0) & (col < geom.cols)
+    n_cells = geom.rows * geom.cols
+    flat_cell = row.clamp(0, geom.rows - 1).long() * geom.cols + col.clamp(0, geom.cols - 1).long()
+    frame_ix, pix = ok.nonzero(as_tuple=True)  # (n,) each: kept points, sorted by (frame, pixel)
+    key = frame_ix * n_cells + flat_cell[frame_ix, pix]  # (n,) one key per (frame, cell)
+    uniq, group = torch.unique(key, sorted=True, return_inverse=True)  # (N,), (n,)
+    z = pts[frame_ix, pix, 2]  # (n,) world heights
+    n = uniq.numel()
+    zmax = torch.full((n,), -torch.inf, dtype=z.dtype, device=z.device)
+    zmax = zmax.scatter_reduce(0, group, z, reduce="amax")  # (N,) highest z per (frame, cell)
+    flat_pix = frame_ix * (h * w) + pix  # (n,) index into the batch's pixels
+    cand = torch.where(z == zmax[group], flat_pix, torch.iinfo(torch.int64).max)
+    win = torch.full((n,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=z.device)
+    win = win.scatter_reduce(0, group, cand, reduce="amin")  # (N,) lowest winning pixel
+    flat_feats = feats.permute(0, 2, 3, 1).reshape(b * h * w, c)  # (B*h*w, C) HWC
+    return Projection(
+        frame=uniq // n_cells,
+        cell=uniq % n_cells,
+        feats=flat_feats[win],  # (N, C)
+        height_m=pts.reshape(-1, 3)[win, 2],  # (N,)
+        pixel=win % (h * w),
+        n_frames=b,
+    )

@@ -1,0 +1,300 @@
+"""Coverage tours through a furnished house, built from the paper's actions.
+
+The agent moves forward ``step_m`` (10 cm) or turns ``turn_deg`` (9 degrees) per step. The tour
+visits the rooms in depth-first order over the door graph; in each room it walks to a few
+viewpoints far from obstacles and looks all around at each. Paths are A* on a 5 cm walkable grid
+that keeps the agent's radius clear of walls and furniture.
+"""
+
+from __future__ import annotations
+
+import enum
+import heapq
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim.house import House, Rect
+from sim.placement import AGENT_RADIUS_M, Placement
+
+__all__ = ["Action", "Pose2D", "TourConfig", "WalkableGrid", "camera_pose", "plan_tour"]
+
+GRID_M = 0.05
+
+
+class Action(enum.Enum):
+    FORWARD = "forward"
+    LEFT = "turn_left"
+    RIGHT = "turn_right"
+
+
+@dataclass(frozen=True)
+class TourConfig:
+    step_m: float = 0.10
+    turn_deg: float = 9.0
+    eye_height_m: float = 1.5
+    pitch_deg: float = 15.0  # downward
+    jitter: bool = False  # small head jitter (pitch, roll, height)
+    jitter_deg: float = 1.0
+    jitter_m: float = 0.01
+    m2_per_viewpoint: float = 9.0
+    max_viewpoints_per_room: int = 4
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    """Agent position (world metres) and heading (radians, 0 = +x, counter-clockwise)."""
+
+    x: float
+    y: float
+    heading: float
+
+
+class WalkableGrid:
+    """Where the agent's centre may be: rooms and door openings minus inflated furniture."""
+
+    def __init__(self, house: House, placements: list[Placement], radius_m: float) -> None:
+        self.cols = int(math.ceil(house.width / GRID_M)) + 1
+        self.rows = int(math.ceil(house.depth / GRID_M)) + 1
+        free = np.zeros((self.rows, self.cols), np.uint8)
+        t2 = house.config.wall_thickness_m / 2
+        for room in house.rooms:
+            self._fill(free, room.rect.shrink(t2 + radius_m), 1)
+        for d in house.doors:
+            reach = t2 + radius_m + 2 * GRID_M
+            if d.axis == "x":
+                r = Rect(d.c - reach, d.lo + radius_m, d.c + reach, d.hi - radius_m)
+            else:
+                r = Rect(d.lo + radius_m, d.c - reach, d.hi - radius_m, d.c + reach)
+            self._fill(free, r, 1)
+        for p in placements:
+            fp = p.footprint
+            if p.z > 1.2:  # wall-hung high enough to walk under
+                continue
+            self._fill(free, Rect(fp.x0 - radius_m, fp.y0 - radius_m,
+                                  fp.x1 + radius_m, fp.y1 + radius_m), 0)
+        self.free = free.astype(bool)
+        # clearance in metres, for paths that keep away from obstacles
+        self.clearance = cv2.distanceTransform(free, cv2.DIST_L2, 5) * GRID_M
+
+    def _fill(self, grid: np.ndarray, r: Rect, value: int) -> None:
+        r0, c0 = self.cell(r.x0, r.y0)
+        r1, c1 = self.cell(r.x1, r.y1)
+        if r1 >= r0 and c1 >= c0:
+            grid[max(r0, 0) : r1 + 1, max(c0, 0) : c1 + 1] = value
+
+    def cell(self, x: float, y: float) -> tuple[int, int]:
+        return int(round(y / GRID_M)), int(round(x / GRID_M))
+
+    def point(self, r: int, c: int) -> tuple[float, float]:
+        return c * GRID_M, r * GRID_M
+
+    def is_free(self, x: float, y: float) -> bool:
+        r, c = self.cell(x, y)
+        return 0 <= r < self.rows and 0 <= c < self.cols and bool(self.free[r, c])
+
+    def nearest_free(self, x: float, y: float) -> tuple[int, int]:
+        rs, cs = np.nonzero(self.free)
+        r, c = self.cell(x, y)
+        k = int(np.argmin((rs - r) ** 2 + (cs - c) ** 2))
+        return int(rs[k]), int(cs[k])
+
+    def astar(self, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]] | None:
+        """8-connected A* with a penalty near obstacles; None when unreachable."""
+        cols = self.cols
+        free = self.free
+        penalty = 1.0 + 2.0 * np.clip(0.4 - self.clearance, 0, None) / 0.4
+        g = {start: 0.0}
+        came: dict[tuple[int, int], tuple[int, int]] = {}
+        gr, gc = goal
+        heap = [(0.0, start)]
+        steps = ((1, 0, 1.0), (-1, 0, 1.0), (0, 1, 1.0), (0, -1, 1.0),
+                 (1, 1, 1.414), (1, -1, 1.414), (-1, 1, 1.414), (-1, -1, 1.414))
+        while heap:
+            _, cur = heapq.heappop(heap)
+            if cur == goal:
+                path = [cur]
+                while cur in came:
+                    cur = came[cur]
+                    path.append(cur)
+                return path[::-1]
+            r, c = cur
+            base = g[cur]
+            for dr, dc, cost in steps:
+                nr, nc = r + dr, c + dc
+                if not (0 <= nr < self.rows and 0 <= nc < cols) or not free[nr, nc]:
+                    continue
+                ng = base + cost * penalty[nr, nc]
+                if ng < g.get((nr, nc), math.inf):
+                    g[(nr, nc)] = ng
+                    came[(nr, nc)] = cur
+                    h = math.hypot(nr - gr, nc - gc)
+                    heapq.heappush(heap, (ng + h, (nr, nc)))
+        return None
+
+    def line_free(self, a: tuple[int, int], b: tuple[int, int]) -> bool:
+        n = int(max(abs(a[0] - b[0]), abs(a[1] - b[1]))) * 2 + 1
+        rs = np.rint(np.linspace(a[0], b[0], n)).astype(int)
+        cs = np.rint(np.linspace(a[1], b[1], n)).astype(int)
+        return bool(self.free[rs, cs].all())
+
+    def simplify(self, path: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        """Drop waypoints that a straight line can skip (string pulling), segments <= 2 m."""
+        out = [path[0]]
+        i = 0
+        while i < len(path) - 1:
+            j = len(path) - 1
+            while j > i + 1 and (
+                not self.line_free(path[i], path[j])
+                or math.dist(path[i], path[j]) * GRID_M > 2.0
+            ):
+                j -= 1
+            out.append(path[j])
+            i = j
+        return out
+
+
+def _viewpoints(grid: WalkableGrid, house: House, cfg: TourConfig,
+                rng: np.random.Generator) -> list[list[tuple[int, int]]]:
+    """Per room, a few free cells far from obstacles and from each other."""
+    out = []
+    for room in house.rooms:
+        r = room.rect
+        r0, c0 = grid.cell(r.x0, r.y0)
+        r1, c1 = grid.cell(r.x1, r.y1)
+        sub = grid.clearance[r0:r1, c0:c1]
+        rs, cs = np.nonzero(sub >= min(0.25, float(sub.max()) * 0.8) if sub.size else sub)
+        if rs.size == 0:
+            out.append([])
+            continue
+        k = int(np.clip(round(r.area / cfg.m2_per_viewpoint), 1, cfg.max_viewpoints_per_room))
+        pts = np.stack([rs + r0, cs + c0], axis=1)
+        score = grid.clearance[pts[:, 0], pts[:, 1]] + rng.uniform(0, 0.05, len(pts))
+        chosen = [pts[int(np.argmax(score))]]
+        for _ in range(k - 1):
+            d = np.min([np.hypot(*(pts - q).T) for q in chosen], axis=0) * GRID_M
+            cand = d + 0.5 * grid.clearance[pts[:, 0], pts[:, 1]]
+            if d.max() < 1.2:
+                break
+            chosen.append(pts[int(np.argmax(cand))])
+        out.append([(int(p[0]), int(p[1])) for p in chosen])
+    return out
+
+
+def _room_order(house: House, start: int) -> list[int]:
+    order, seen, stack = [], set(), [start]
+    while stack:
+        r = stack.pop()
+        if r in seen:
+            continue
+        seen.add(r)
+        order.append(r)
+        nbrs = sorted(n for n, _ in house.neighbours(r))
+        stack.extend(n for n in reversed(nbrs) if n not in seen)
+    return order
+
+
+class _Walker:
+    """Turns and forward steps toward targets, recording every pose."""
+
+    def __init__(self, grid: WalkableGrid, cfg: TourConfig, pose: Pose2D) -> None:
+        self.grid = grid
+        self.cfg = cfg
+        self.turn = math.radians(cfg.turn_deg)
+        self.k = int(round(pose.heading / self.turn))  # heading = k * turn exactly
+        self.x, self.y = pose.x, pose.y
+        self.poses: list[Pose2D] = [self.pose]
+        self.actions: list[Action] = []
+
+    @property
+    def pose(self) -> Pose2D:
+        return Pose2D(self.x, self.y, self.k * self.turn)
+
+    def _record(self, a: Action) -> None:
+        self.actions.append(a)
+        self.poses.append(self.pose)
+
+    def face(self, heading: float) -> None:
+        err = (heading - self.k * self.turn + math.pi) % (2 * math.pi) - math.pi
+        n = int(round(err / self.turn))
+        for _ in range(abs(n)):
+            self.k += 1 if n > 0 else -1
+            self._record(Action.LEFT if n > 0 else Action.RIGHT)
+
+    def look_around(self) -> None:
+        for _ in range(int(round(2 * math.pi / self.turn))):
+            self.k += 1
+            self._record(Action.LEFT)
+
+    def walk_to(self, x: float, y: float) -> bool:
+        """Face (x, y) and step toward it; False when a step would leave the walkable space."""
+        dist = math.hypot(x - self.x, y - self.y)
+        if dist < self.cfg.step_m / 2:
+            return True
+        self.face(math.atan2(y - self.y, x - self.x))
+        h = self.k * self.turn
+        for _ in range(int(round(dist / self.cfg.step_m))):
+            nx = self.x + self.cfg.step_m * math.cos(h)
+            ny = self.y + self.cfg.step_m * math.sin(h)
+            if not self.grid.is_free(nx, ny):
+                return False
+            self.x, self.y = nx, ny
+            self._record(Action.FORWARD)
+        return True
+
+
+def plan_tour(
+    house: House, placements: list[Placement], rng: np.random.Generator, cfg: TourConfig | None = None
+) -> tuple[list[Pose2D], list[Action]]:
+    """Poses (one per step, the first before any action) and the actions between them."""
+    cfg = cfg or TourConfig()
+    grid = WalkableGrid(house, placements, AGENT_RADIUS_M)
+    views = _viewpoints(grid, house, cfg, rng)
+    start_room = max(house.rooms, key=lambda r: (r.type.value == "hall", r.rect.area)).index
+    order = _room_order(house, start_room)
+    targets = [v for r in order for v in views[r]]
+    if not targets:
+        raise ValueError(f"house {house.seed} has no walkable viewpoint")
+    sx, sy = grid.point(*targets[0])
+    walker = _Walker(grid, cfg, Pose2D(sx, sy, float(rng.uniform(0, 2 * math.pi))))
+    for target in targets:
+        for _attempt in range(4):
+            here = grid.cell(walker.x, walker.y)
+            if not grid.free[here]:
+                here = grid.nearest_free(walker.x, walker.y)
+            path = grid.astar(here, target)
+            if path is None:
+                break
+            ok = True
+            for wp in grid.simplify(path)[1:]:
+                if not walker.walk_to(*grid.point(*wp)):
+                    ok = False
+                    break
+            if ok:
+                break
+        walker.look_around()
+    return walker.poses, walker.actions
+
+
+def camera_pose(p: Pose2D, cfg: TourConfig, rng: np.random.Generator | None = None) -> np.ndarray:
+    """(4, 4) camera-to-world pose of the eye camera at ``p`` (optical frame: x right, y down,
+    z forward), pitched down ``pitch_deg``, with optional jitter."""
+    pitch, roll, height = math.radians(cfg.pitch_deg), 0.0, cfg.eye_height_m
+    if cfg.jitter and rng is not None:
+        pitch += math.radians(float(rng.normal(0, cfg.jitter_deg)))
+        roll = math.radians(float(rng.normal(0, cfg.jitter_deg)))
+        height += float(rng.normal(0, cfg.jitter_m))
+    ch, sh = math.cos(p.heading), math.sin(p.heading)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    fwd = np.array([ch * cp, sh * cp, -sp])
+    right = np.array([sh, -ch, 0.0])
+    down = np.cross(fwd, right)
+    if roll:
+        c, s = math.cos(roll), math.sin(roll)
+        right, down = c * right + s * down, -s * right + c * down
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2] = right, down, fwd
+    c2w[:3, 3] = [p.x, p.y, height]
+    return c2w

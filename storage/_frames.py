@@ -1,0 +1,271 @@
+"""Assemble tour frames from a stream of colour, depth, pose and calibration messages.
+
+Messages are decoded (protobuf/JSON) as they arrive and held for a window of
+``max(tolerance, max_pose_gap)`` behind the newest stamp seen; images are decoded only when a
+frame is emitted. Memory is bounded by the window, not by the file.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+from collections import Counter
+from collections.abc import Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+from mcap.records import Message
+
+from storage import _foxglove
+from storage._geometry import interpolate_pose, pose_matrix
+from storage.conventions import Intrinsics
+from storage.exceptions import InvalidTour
+from storage.topics import (
+    CALIBRATION_TOPIC,
+    CAMERA_FRAME,
+    COLOR_TOPIC,
+    DEPTH_TOPIC,
+    GT_INSTANCES_TOPIC,
+    POSE_TOPIC,
+    SCHEMA_CALIBRATION,
+    SCHEMA_COMPRESSED_IMAGE,
+    SCHEMA_FRAME_TRANSFORM,
+    SCHEMA_RAW_IMAGE,
+    WORLD_FRAME,
+)
+
+__all__ = ["FrameAssembler", "decode_image_gray16"]
+
+log = logging.getLogger(__name__)
+
+_ACCEPTED = {
+    COLOR_TOPIC: (SCHEMA_COMPRESSED_IMAGE, SCHEMA_RAW_IMAGE),
+    DEPTH_TOPIC: (SCHEMA_RAW_IMAGE, SCHEMA_COMPRESSED_IMAGE),
+    CALIBRATION_TOPIC: (SCHEMA_CALIBRATION,),
+    POSE_TOPIC: (SCHEMA_FRAME_TRANSFORM,),
+    GT_INSTANCES_TOPIC: (SCHEMA_RAW_IMAGE, SCHEMA_COMPRESSED_IMAGE),
+}
+_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
+_MAX_LOGGED_SKIPS = 10
+
+
+def decode_image_gray16(data: bytes, what: str) -> np.ndarray:
+    """A png/jpeg single-channel image as stored (uint8 or uint16); InvalidTour if it fails."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise InvalidTour(f"{what}: not a single-channel png/jpeg image")
+    return img
+
+
+def _raw_pixels(msg: dict[str, Any], dtype: str, channels: int, what: str) -> np.ndarray:
+    """(H, W, C) view of a RawImage's rows, honouring ``step``."""
+    h, w = msg["height"], msg["width"]
+    item = np.dtype(dtype).itemsize * channels
+    step = msg["step"] or w * item
+    data = msg["data"]
+    if h <= 0 or w <= 0 or step < w * item or len(data) < step * (h - 1) + w * item:
+        raise InvalidTour(f"{what}: {msg['encoding']} image {w}x{h} step {step} "
+                          f"does not fit its {len(data)} bytes")
+    rows = np.frombuffer(data, np.uint8)[: step * h]
+    if rows.size < step * h:  # the last row may lack its padding
+        rows = np.concatenate([rows, np.zeros(step * h - rows.size, np.uint8)])
+    rows = rows.reshape(h, step)[:, : w * item]  # (H, W*item) bytes without padding
+    return np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels)
+
+
+def _decode_color(schema: str, msg: dict[str, Any], what: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB."""
+    if schema == SCHEMA_COMPRESSED_IMAGE:
+        bgr = cv2.imdecode(np.frombuffer(msg["data"], np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InvalidTour(f"{what}: {msg['format']!r} data does not decode as an image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    enc = msg["encoding"]
+    if enc not in _CHANNELS:
+        raise InvalidTour(f"{what}: unsupported colour encoding {enc!r}")
+    px = _raw_pixels(msg, "u1", _CHANNELS[enc], what)
+    if _CHANNELS[enc] == 1:
+        return np.repeat(px, 3, axis=2)
+    rgb = px[..., :3]
+    return np.ascontiguousarray(rgb[..., ::-1] if enc.startswith("bgr") else rgb)
+
+
+def _decode_depth(schema: str, msg: dict[str, Any], what: str) -> np.ndarray:
+    """(H, W) float32 metres, 0 = invalid."""
+    if schema == SCHEMA_COMPRESSED_IMAGE:  # 16-bit png millimetres
+        mm = decode_image_gray16(msg["data"], what)
+        return mm.astype(np.float32) / np.float32(1000.0)
+    enc = msg["encoding"]
+    if enc in ("16UC1", "mono16"):
+        return _raw_pixels(msg, "<u2", 1, what)[..., 0].astype(np.float32) / np.float32(1000.0)
+    if enc == "32FC1":
+        d = _raw_pixels(msg, "<f4", 1, what)[..., 0].astype(np.float32)
+        return np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0))
+    raise InvalidTour(f"{what}: unsupported depth encoding {enc!r}")
+
+
+def _decode_instances(schema: str, msg: dict[str, Any], what: str) -> np.ndarray:
+    if schema == SCHEMA_COMPRESSED_IMAGE:
+        return decode_image_gray16(msg["data"], what).astype(np.uint16)
+    if msg["encoding"] not in ("16UC1", "mono16"):
+        raise InvalidTour(f"{what}: instance ids must be 16UC1, not {msg['encoding']!r}")
+    return _raw_pixels(msg, "<u2", 1, what)[..., 0].astype(np.uint16)
+
+
+class _Track:
+    """Messages of one topic sorted by stamp: (stamp_ns, seq, schema, decoded)."""
+
+    def __init__(self) -> None:
+        self.stamps: list[int] = []
+        self.items: list[tuple[int, int, str, dict[str, Any]]] = []
+
+    def add(self, item: tuple[int, int, str, dict[str, Any]]) -> None:
+        i = bisect.bisect_right(self.stamps, item[0])
+        self.stamps.insert(i, item[0])
+        self.items.insert(i, item)
+
+    def nearest(self, t: int, tol: int) -> tuple[int, int, str, dict[str, Any]] | None:
+        i = bisect.bisect_left(self.stamps, t)
+        best = None
+        for j in (i - 1, i):
+            if 0 <= j < len(self.stamps) and abs(self.stamps[j] - t) <= tol:
+                if best is None or abs(self.stamps[j] - t) < abs(self.stamps[best] - t):
+                    best = j
+        return None if best is None else self.items[best]
+
+    def before(self, t: int, inclusive: bool) -> tuple[int, int, str, dict[str, Any]] | None:
+        i = (bisect.bisect_right if inclusive else bisect.bisect_left)(self.stamps, t)
+        return self.items[i - 1] if i > 0 else None
+
+    def after(self, t: int) -> tuple[int, int, str, dict[str, Any]] | None:
+        i = bisect.bisect_right(self.stamps, t)
+        return self.items[i] if i < len(self.items) else None
+
+    def drop_before(self, t: int, keep_one: bool) -> None:
+        i = bisect.bisect_left(self.stamps, t)
+        if keep_one:
+            i = max(i - 1, 0)
+        del self.stamps[:i], self.items[:i]
+
+
+class FrameAssembler:
+    """Feed messages with ``add``; frames come out once the window has passed them."""
+
+    def __init__(self, tolerance_ns: int, max_pose_gap_ns: int) -> None:
+        self.tol = tolerance_ns
+        self.gap = max_pose_gap_ns
+        self.window = max(tolerance_ns, max_pose_gap_ns)
+        self.tracks = {t: _Track() for t in _ACCEPTED}
+        self.watermark: int | None = None
+        self.seen: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        self.skipped: Counter[str] = Counter()
+        self.emitted = 0
+        self._last_index = -1
+
+    def add(self, topic: str, schema: str, encoding: str, message: Message) -> Iterator[tuple]:
+        if topic not in _ACCEPTED:
+            return
+        if schema not in _ACCEPTED[topic]:
+            self.ignored[f"{topic} has schema {schema!r}"] += 1
+            return
+        try:
+            msg = _foxglove.decode(schema, encoding, message.data)
+        except _foxglove.MessageDecodeError as e:
+            raise InvalidTour(f"message on {topic} at log_time {message.log_time} does not decode "
+                              f"as {schema} ({encoding}): {e}") from None
+        if topic == POSE_TOPIC and (msg["parent_frame_id"], msg["child_frame_id"]) != (
+            WORLD_FRAME, CAMERA_FRAME
+        ):
+            self.ignored[f"{topic} {msg['parent_frame_id']!r}->{msg['child_frame_id']!r} "
+                         f"(want {WORLD_FRAME!r}->{CAMERA_FRAME!r})"] += 1
+            return
+        stamp = msg["stamp_ns"] or message.log_time
+        self.seen[topic] += 1
+        self.tracks[topic].add((stamp, message.sequence, schema, msg))
+        if self.watermark is None or stamp > self.watermark:
+            self.watermark = stamp
+            yield from self._flush(self.watermark - self.window)
+
+    def finish(self) -> Iterator[tuple]:
+        if self.watermark is not None:
+            yield from self._flush(None)
+
+    def _skip(self, why: str, stamp: int) -> None:  # returns None for `return self._skip(...)`
+        self.skipped[why] += 1
+        if sum(self.skipped.values()) <= _MAX_LOGGED_SKIPS:
+            log.warning("skipping the colour frame at %d ns: %s", stamp, why)
+
+    def _flush(self, upto: int | None) -> Iterator[tuple]:
+        colors = self.tracks[COLOR_TOPIC]
+        while colors.items and (upto is None or colors.stamps[0] < upto):
+            del colors.stamps[0]
+            frame = self._frame(colors.items.pop(0))
+            if frame is not None:
+                self.emitted += 1
+                yield frame
+        cutoff = (colors.stamps[0] if colors.stamps else (upto or 0)) - self.window
+        for topic, track in self.tracks.items():
+            if topic != COLOR_TOPIC:
+                track.drop_before(cutoff, keep_one=topic in (POSE_TOPIC, CALIBRATION_TOPIC))
+
+    def _pose(self, t: int) -> np.ndarray | None:
+        poses = self.tracks[POSE_TOPIC]
+        p0 = poses.before(t, inclusive=True)
+        if p0 is not None and p0[0] == t:
+            return pose_matrix(p0[3]["translation"], p0[3]["rotation"])
+        p1 = poses.after(t)
+        if p0 is None or p1 is None or p1[0] - p0[0] > self.gap:
+            return None
+        a = (t - p0[0]) / (p1[0] - p0[0])
+        m0, m1 = p0[3], p1[3]
+        return interpolate_pose(m0["translation"], m0["rotation"], m1["translation"],
+                                m1["rotation"], a)
+
+    def _frame(self, color: tuple[int, int, str, dict[str, Any]]) -> tuple | None:
+        """(index, stamp_ns, rgb, depth_m, intr, c2w, instances) or None (skipped)."""
+        t, seq, schema, msg = color
+        index = seq if seq > self._last_index else self._last_index + 1
+        self._last_index = index
+        depth = self.tracks[DEPTH_TOPIC].nearest(t, self.tol)
+        if depth is None:
+            return self._skip(f"no depth within {self.tol / 1e6:g} ms", t)
+        try:
+            c2w = self._pose(t)
+        except ValueError as e:
+            return self._skip(f"bad pose: {e}", t)
+        if c2w is None:
+            return self._skip(f"no pose at that stamp nor neighbours within "
+                              f"{self.gap / 1e6:g} ms", t)
+        calib = self.tracks[CALIBRATION_TOPIC].before(t + self.tol, inclusive=True)
+        calib = calib or self.tracks[CALIBRATION_TOPIC].after(t)
+        if calib is None:
+            return self._skip("no calibration", t)
+        where = f"frame at {t} ns"
+        rgb = _decode_color(schema, msg, f"{COLOR_TOPIC} {where}")
+        depth_m = _decode_depth(depth[2], depth[3], f"{DEPTH_TOPIC} {where}")
+        h, w = rgb.shape[:2]
+        c = calib[3]
+        if depth_m.shape != (h, w) or (c["width"], c["height"]) != (w, h) or len(c["K"]) != 9:
+            return self._skip(f"sizes disagree: colour {w}x{h}, depth {depth_m.shape[::-1]}, "
+                              f"calibration {c['width']}x{c['height']} with {len(c['K'])} K", t)
+        k = c["K"]
+        intr = Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), w, h)
+        inst_msg = self.tracks[GT_INSTANCES_TOPIC].nearest(t, self.tol)
+        instances = None
+        if inst_msg is not None:
+            instances = _decode_instances(inst_msg[2], inst_msg[3], f"{GT_INSTANCES_TOPIC} {where}")
+            if instances.shape != (h, w):
+                raise InvalidTour(f"{GT_INSTANCES_TOPIC} {where} is {instances.shape}, "
+                                  f"colour is {(h, w)}")
+        return (index, t, rgb, depth_m.astype(np.float32), intr, c2w, instances)
+
+    def skip_summary(self) -> str:
+        parts = [f"{n} colour frames skipped ({why})" for why, n in self.skipped.items()]
+        parts += [f"{n} messages ignored ({why})" for why, n in self.ignored.items()]
+        return "; ".join(parts) or "nothing skipped"
+
+    def log_skips(self) -> None:
+        if self.skipped or self.ignored:
+            log.warning("tour read with %d frames; %s", self.emitted, self.skip_summary())

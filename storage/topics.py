@@ -1,0 +1,49 @@
+"""Names of the tour file format, written once: topics, schemas, metadata and attachments.
+
+See ``docs/tour-format.md``.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ALL_TOPICS",
+    "CALIBRATION_TOPIC",
+    "CAMERA_FRAME",
+    "COLOR_TOPIC",
+    "DEPTH_TOPIC",
+    "GT_INSTANCES_TOPIC",
+    "INSTANCE_MAP_ATTACHMENT",
+    "INSTANCES_ATTACHMENT",
+    "MAP_METADATA",
+    "POSE_TOPIC",
+    "QUESTIONS_ATTACHMENT",
+    "SCHEMA_CALIBRATION",
+    "SCHEMA_COMPRESSED_IMAGE",
+    "SCHEMA_FRAME_TRANSFORM",
+    "SCHEMA_RAW_IMAGE",
+    "SEMANTIC_MAP_ATTACHMENT",
+    "TOUR_METADATA",
+    "WORLD_FRAME",
+]
+
+COLOR_TOPIC = "/camera/color"
+DEPTH_TOPIC = "/camera/depth"
+CALIBRATION_TOPIC = "/camera/calibration"
+POSE_TOPIC = "/camera/pose"
+GT_INSTANCES_TOPIC = "/gt/instances"
+ALL_TOPICS = (COLOR_TOPIC, DEPTH_TOPIC, CALIBRATION_TOPIC, POSE_TOPIC, GT_INSTANCES_TOPIC)
+
+SCHEMA_COMPRESSED_IMAGE = "foxglove.CompressedImage"
+SCHEMA_RAW_IMAGE = "foxglove.RawImage"
+SCHEMA_CALIBRATION = "foxglove.CameraCalibration"
+SCHEMA_FRAME_TRANSFORM = "foxglove.FrameTransform"
+
+WORLD_FRAME = "world"
+CAMERA_FRAME = "camera"  # the camera optical frame (OpenCV: x right, y down, z forward)
+
+MAP_METADATA = "emqa.map"
+TOUR_METADATA = "emqa.tour"
+SEMANTIC_MAP_ATTACHMENT = "gt/semantic_map.png"
+INSTANCE_MAP_ATTACHMENT = "gt/instance_map.png"
+INSTANCES_ATTACHMENT = "gt/instances.json"
+QUESTIONS_ATTACHMENT = "gt/questions.json"
