@@ -126,7 +126,8 @@ def parse_question(text: str) -> ParsedQuestion:
             kind = QuestionType.LAST  # "when did you see the X" asks for the latest sighting
         if obj not in SYNONYMS:
             raise QuestionError(
-                f"unknown object {obj!r} in {text!r}; known: {', '.join(sorted(SYNONYMS))}"
+                f"unknown object {obj!r} in {text!r}; known categories: {', '.join(CATEGORIES)} "
+                "(and their synonyms in models.question.SYNONYMS)"
             )
         return ParsedQuestion(kind or QuestionType.SPATIAL, SYNONYMS[obj])
     raise QuestionError(

@@ -94,16 +94,206 @@ class _Pick(NamedTuple):
 
     key: str
     category: str
-    swap_wd: bool = False  # catalog width and depth are the wrong way round
+    ignore_rotation: bool = False  # the catalog's modelRotation distorts the model (see _ALLOW)
     against_wall: bool | None = None  # None: the class default
 
 
 # The curated allow-list, chosen by reading names and sizes and checking renders of each model
-# (front at -y, sane size, <= 40k triangles). Left out on purpose: children's furniture and toys,
-# outdoor pieces, beds/sofas/plants over 40k triangles (Blend Swap bed1, bedWithTexture, lettoCloud,
-# bunkBed, L_shaped_sofa, decorativePlant, spider plant, tulips, lilies), composite "room" models.
-_ALLOW: tuple[_Pick, ...] = ()
+# (front at -y, sane size, <= 40k triangles, proportions close to the catalog size: no entry has
+# width and depth swapped; two tables whose modelRotation would stretch them 2-3x ignore it).
+# Left out on purpose: toys, outdoor and exterior pieces, models over 40k triangles (Blend Swap
+# bed1, bedWithTexture, lettoCloud, bunkBed, L_shaped_sofa, washbasin, decorativePlant, orchids;
+# spider plant, tulips, white lily, Scopia ficus, calla lilies), composites that are not one class
+# (vanities with mirrors, loft bed with desk, wall units, dressing table, corner units, classroom
+# seat, armchair with ottoman), bean bags, benches, tiny plants, a shelf unit with no MTL.
+# Bedside tables count as drawers (mpcat40 files nightstands under chest_of_drawers); kitchen base
+# units with a worktop count as counters; wood stoves as fireplaces. Desks stand against a wall.
+_B, _Y, _K, _S = "Blend Swap CC-0#", "Blend Swap CC-BY#", "Kator Legaz#", "Scopia#"
+_ALLOW: tuple[_Pick, ...] = (
+    # shelving
+    _Pick(_B + "bookcase", "shelving"),
+    _Pick(_B + "shelves", "shelving"),
+    _Pick(_B + "verticalShelves", "shelving"),
+    _Pick(_Y + "bookcase", "shelving"),
+    _Pick(_K + "utility-shelving", "shelving"),
+    _Pick(_K + "full-bookcase", "shelving"),
+    _Pick(_S + "dining_room", "shelving"),
+    # drawers
+    _Pick(_Y + "chest", "drawers"),
+    _Pick(_Y + "dresserWithDrawers", "drawers"),
+    _Pick(_S + "changing-table", "drawers"),
+    _Pick(_B + "bedsideTable2", "drawers"),
+    _Pick(_Y + "bedsideTable", "drawers"),
+    _Pick(_K + "filing-cabinet", "drawers"),
+    # bed
+    _Pick(_B + "bed2", "bed"),
+    _Pick(_B + "bed3", "bed"),
+    _Pick(_Y + "juniorBed", "bed"),
+    _Pick(_S + "bed1", "bed"),
+    _Pick(_S + "iron_bed", "bed"),
+    _Pick(_S + "children_bed", "bed"),
+    _Pick(_S + "captains-bed", "bed"),
+    _Pick(_S + "day_bed_frame", "bed"),
+    _Pick(_S + "futon", "bed"),
+    # fireplace
+    _Pick(_S + "fireplace1", "fireplace"),
+    _Pick(_S + "fireplace2", "fireplace"),
+    _Pick(_S + "furnace", "fireplace"),
+    # sofa
+    _Pick(_B + "sofa", "sofa"),
+    _Pick(_B + "winchesterSofa", "sofa"),
+    _Pick(_B + "couch", "sofa"),
+    _Pick(_B + "couch2", "sofa"),
+    _Pick(_B + "sofa2", "sofa"),
+    _Pick(_Y + "cornerSofa", "sofa"),
+    _Pick(_Y + "sofa2", "sofa"),
+    _Pick(_Y + "sofa3", "sofa"),
+    _Pick(_Y + "couch3", "sofa"),
+    _Pick(_K + "futon-couch", "sofa"),
+    _Pick(_K + "mid-century-bench-sofa", "sofa"),
+    _Pick(_K + "mid-century-sofa", "sofa"),
+    _Pick(_S + "clear_sofa", "sofa"),
+    _Pick(_S + "simple_sofa", "sofa"),
+    _Pick(_S + "beige_sofa_2seats", "sofa"),
+    _Pick(_S + "beige_sofa", "sofa"),
+    _Pick(_S + "burlap_sofa", "sofa"),
+    _Pick(_S + "leather_sofa", "sofa"),
+    _Pick(_S + "sofa_white_beige", "sofa"),
+    _Pick(_S + "convertible-sofa-BZ-closed", "sofa"),
+    # table
+    _Pick(_B + "oakTable", "table"),
+    _Pick(_B + "tableWithTablecloth", "table"),
+    _Pick(_B + "table", "table"),
+    _Pick(_B + "desk", "table", against_wall=True),
+    _Pick(_B + "lbDesk", "table", against_wall=True),
+    _Pick(_Y + "biurko3", "table", against_wall=True),
+    _Pick(_Y + "cafe_set_mota_table", "table"),
+    _Pick(_Y + "cafe_set_tonon_table", "table"),
+    _Pick(_Y + "coffeeTable", "table"),
+    _Pick(_Y + "simpleDesk", "table", against_wall=True),
+    _Pick(_Y + "table", "table"),
+    _Pick(_Y + "officeTable", "table"),
+    _Pick(_K + "folding-table", "table"),
+    _Pick(_K + "glass-dining-table", "table"),
+    _Pick(_S + "black_table", "table", ignore_rotation=True),
+    _Pick(_S + "saloon_table", "table"),
+    _Pick(_S + "coffee_table", "table"),
+    _Pick(_S + "table3", "table"),
+    _Pick(_S + "table4", "table", ignore_rotation=True),
+    _Pick(_S + "wooden_table_office", "table"),
+    _Pick(_S + "metal_glass_table", "table"),
+    _Pick(_S + "glass_table_office", "table"),
+    _Pick(_S + "desk_table", "table"),
+    _Pick(_S + "bar_table", "table"),
+    _Pick(_S + "kids_desk_table", "table", against_wall=True),
+    _Pick(_S + "kids_wooden_desk", "table", against_wall=True),
+    _Pick(_S + "living_room_table", "table"),
+    _Pick(_S + "table_wood_and_iron", "table"),
+    _Pick(_S + "wooden_office_alder_table", "table"),
+    _Pick(_S + "wooden_office_pear_table_rect", "table"),
+    _Pick(_S + "wooden_office_pear_table", "table"),
+    _Pick(_S + "wooden_office_teak_table", "table"),
+    _Pick(_S + "white_kitchen_table", "table"),
+    _Pick(_S + "coffee-table2", "table"),
+    _Pick(_S + "table-on-trestles", "table"),
+    _Pick(_S + "table-with-leaning-feet", "table"),
+    _Pick(_S + "round-table", "table"),
+    # chair
+    _Pick(_B + "armchair", "chair"),
+    _Pick(_B + "oakChair", "chair"),
+    _Pick(_B + "plasticChair", "chair"),
+    _Pick(_B + "silla2", "chair"),
+    _Pick(_B + "stool", "chair"),
+    _Pick(_B + "sillaBlanca", "chair"),
+    _Pick(_B + "armchair2", "chair"),
+    _Pick(_B + "chair", "chair"),
+    _Pick(_B + "modernArmchair", "chair"),
+    _Pick(_B + "antiqueChair", "chair"),
+    _Pick(_B + "chairWithCushion", "chair"),
+    _Pick(_B + "chair2", "chair"),
+    _Pick(_B + "osakaChair", "chair"),
+    _Pick(_B + "winchesterArmchair", "chair"),
+    _Pick(_B + "designChair", "chair"),
+    _Pick(_B + "stool2", "chair"),
+    _Pick(_B + "thonet", "chair"),
+    _Pick(_Y + "cafe_set_mota_chair", "chair"),
+    _Pick(_Y + "cafe_set_tonon_chair", "chair"),
+    _Pick(_Y + "chairWithCushion", "chair"),
+    _Pick(_Y + "ella_chair_f", "chair"),
+    _Pick(_Y + "green_stool", "chair"),
+    _Pick(_Y + "leaf_chair", "chair"),
+    _Pick(_Y + "armchair1", "chair"),
+    _Pick(_Y + "fotel", "chair"),
+    _Pick(_Y + "foldingChair", "chair"),
+    _Pick(_Y + "plaidChair", "chair"),
+    _Pick(_Y + "armChair2", "chair"),
+    _Pick(_Y + "kitchenChair", "chair"),
+    _Pick(_Y + "chair3", "chair"),
+    _Pick(_Y + "chair4", "chair"),
+    _Pick(_K + "mid-century-chair", "chair"),
+    _Pick(_K + "bar-stool", "chair"),
+    _Pick(_K + "dining-chair", "chair"),
+    _Pick(_K + "office-chair", "chair"),
+    _Pick(_S + "armchair3", "chair"),
+    _Pick(_S + "armchair", "chair"),
+    _Pick(_S + "armchair1", "chair"),
+    _Pick(_S + "chair3", "chair"),
+    _Pick(_S + "chair4", "chair"),
+    _Pick(_S + "chair", "chair"),
+    _Pick(_S + "office_chair", "chair"),
+    _Pick(_S + "tubular_chair", "chair"),
+    _Pick(_S + "armchair2", "chair"),
+    _Pick(_S + "bar_chair", "chair"),
+    _Pick(_S + "kids_desk_chair", "chair"),
+    _Pick(_S + "kitchen_stool", "chair"),
+    _Pick(_S + "modern_armchair", "chair"),
+    _Pick(_S + "plastic_chair", "chair"),
+    _Pick(_S + "white_kitchen_chair", "chair"),
+    _Pick(_S + "ryokanChair", "chair"),
+    # cabinet
+    _Pick(_B + "televisionCabinet", "cabinet"),
+    _Pick(_Y + "tvStand", "cabinet"),
+    _Pick(_B + "wardrobeWithSlidingDoors", "cabinet"),
+    _Pick(_B + "cupboard", "cabinet"),
+    _Pick(_Y + "wardrobe", "cabinet"),
+    _Pick(_Y + "wardrobe2", "cabinet"),
+    _Pick(_S + "wardrobe1", "cabinet"),
+    _Pick(_S + "office_furniture1", "cabinet"),
+    _Pick(_B + "highCabinet", "cabinet"),
+    _Pick(_B + "glassDoorCabinet", "cabinet"),
+    _Pick(_B + "upperCabinet", "cabinet"),
+    _Pick(_B + "smallUpperCabinet", "cabinet"),
+    _Pick(_Y + "kitchenUpperCabinet", "cabinet"),
+    _Pick(_Y + "kitchenSmallUpperCabinet", "cabinet"),
+    _Pick(_Y + "kitchenGlassDoorCabinet", "cabinet"),
+    # plant
+    _Pick(_B + "littlePlant", "plant"),
+    _Pick(_B + "augalas", "plant"),
+    _Pick(_B + "plant", "plant"),
+    _Pick(_Y + "luckyBamboo", "plant"),
+    _Pick(_Y + "mediumIndoorPlant", "plant"),
+    _Pick(_Y + "yuccaPlant", "plant"),
+    _Pick(_Y + "decorativePlant", "plant"),
+    _Pick(_S + "maceta", "plant"),
+    _Pick(_S + "bonsai-tree", "plant"),
+    # counter
+    _Pick(_Y + "kitchenIsland", "counter", against_wall=False),
+    _Pick(_B + "lowerCabinet", "counter"),
+    _Pick(_B + "drawersCabinet", "counter"),
+    _Pick(_Y + "kitchenDrawersCabinet", "counter"),
+    _Pick(_Y + "kitchenLowerCabinet", "counter"),
+    _Pick(_Y + "kitchenSmallLowerCabinet", "counter"),
+    # sink
+    _Pick(_B + "sinkCabinet", "sink"),
+    _Pick(_Y + "kitchenSink", "sink"),
+    _Pick(_Y + "washbasin_jay_hardy", "sink"),
+    _Pick(_S + "bathroom3", "sink"),
+    _Pick(_S + "bathroom4", "sink"),
+    _Pick(_S + "small_lavatory", "sink"),
+    _Pick(_B + "modernVanity", "sink"),
+)
 
+_ROTATION_IGNORED = frozenset(p.key for p in _ALLOW if p.ignore_rotation)
 _N_CUSHIONS = 10
 _N_COUNTERS = 5
 _COUNTER_LENGTHS_M = (1.2, 1.8, 2.4, 3.0, 3.6)
@@ -211,8 +401,6 @@ def _catalog(furniture_dir: str) -> tuple[FurnitureModel, ...]:
         if e is None:
             continue
         w, d, h = e.size_cm
-        if pick.swap_wd:
-            w, d = d, w
         wall = _AGAINST_WALL.__contains__(pick.category)
         models.append(
             FurnitureModel(
@@ -346,7 +534,8 @@ def _load_parts(
         pos = obj.v[corners[:, 0]] @ full.T + offset  # (N, 3)
         e1 = pos[1::3] - pos[0::3]
         e2 = pos[2::3] - pos[0::3]
-        flat, _ = _unit(np.cross(e1, e2))  # (T, 3)
+        flat, ok = _unit(np.cross(e1, e2))  # (T, 3)
+        flat[~ok] = (0.0, 0.0, 1.0)  # degenerate triangles: any unit normal will do
         nrm = np.repeat(flat, 3, axis=0)  # (N, 3)
         has_n = corners[:, 2] >= 0
         if has_n.any() and len(obj.vn):
@@ -382,7 +571,8 @@ def load_mesh(model: FurnitureModel, furniture_dir: str | Path = DEFAULT_FURNITU
         return _procedural_mesh(model.key)
     entry = _entries(str(furniture_dir))[model.key]
     size = (model.width_m, model.depth_m, model.height_m)
-    parts = _load_parts(str(entry.zip_path), entry.model, entry.rotation, size)
+    rotation = None if model.key in _ROTATION_IGNORED else entry.rotation
+    parts = _load_parts(str(entry.zip_path), entry.model, rotation, size)
     return Mesh(
         [
             MeshPart(p.positions, p.normals, p.uvs, Material(p.color, p.texture, p.name))

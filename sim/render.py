@@ -283,16 +283,23 @@ class Renderer:
     One GL context per renderer; not thread-safe. Use as a context manager or call ``close``.
     ``max_texture`` caps the side of the (square) texture array layers every texture is
     resampled to; the layers are the smallest power of two >= the largest texture, up to that cap.
+    ``topdown_tile`` is the largest top-down framebuffer side; bigger maps are rendered in tiles.
     """
 
     def __init__(
-        self, intr: Intrinsics, near_m: float = 0.05, far_m: float = 30.0, max_texture: int = 512
+        self,
+        intr: Intrinsics,
+        near_m: float = 0.05,
+        far_m: float = 30.0,
+        max_texture: int = 512,
+        topdown_tile: int = TOPDOWN_TILE,
     ) -> None:
         if not 0 < near_m < far_m:
             raise ValueError(f"need 0 < near_m < far_m, got {near_m}, {far_m}")
         self.intr = intr
         self.near_m, self.far_m = near_m, far_m
         self.max_texture = max_texture
+        self.topdown_tile = topdown_tile
         self._ctx = _create_context()
         ctx = self._ctx
         self._max_fb = min(
@@ -437,14 +444,13 @@ class Renderer:
         prog["u_pt_k"].write(k.tobytes())
 
     # ------------------------------------------------------------------ views
-    def _draw(self, vao: moderngl.VertexArray, visible: np.ndarray) -> None:
-        """Draw the objects flagged in ``visible`` (n_objects,) bool, merging adjacent ranges."""
-        idx = np.flatnonzero(visible)
-        if len(idx) == 0:
+    def _draw(self, vao: moderngl.VertexArray, order: np.ndarray) -> None:
+        """Draw objects in the order of ``order`` (k,) int, merging runs of adjacent ranges."""
+        if len(order) == 0:
             return
-        starts = np.flatnonzero(np.diff(idx, prepend=-2) != 1)  # runs of consecutive objects
-        ends = np.append(starts[1:], len(idx)) - 1
-        for s, e in zip(idx[starts], idx[ends], strict=True):
+        starts = np.flatnonzero(np.diff(order, prepend=-2) != 1)  # runs of consecutive objects
+        ends = np.append(starts[1:], len(order)) - 1
+        for s, e in zip(order[starts], order[ends], strict=True):
             first = int(self._ranges[s, 0])
             count = int(self._ranges[e, 0] + self._ranges[e, 1]) - first
             vao.render(moderngl.TRIANGLES, vertices=count, first=first)
@@ -476,7 +482,11 @@ class Renderer:
         ctx.enable_only(moderngl.DEPTH_TEST)
         self._prog["u_mvp"].write(mvp.T.astype(np.float32).tobytes())  # GL is column-major
         self._prog["u_zrow"].value = tuple(float(x) for x in w2c[2])
-        self._draw(self._vao, self._in_frustum(mvp))
+        # Visible objects front to back (distance to the box) so early depth tests skip shading.
+        visible = np.flatnonzero(self._in_frustum(mvp))
+        eye = c2w[:3, 3]
+        gap = np.maximum(self._lo[visible] - eye, 0) + np.maximum(eye - self._hi[visible], 0)
+        self._draw(self._vao, visible[np.argsort((gap**2).sum(axis=1), kind="stable")])
         w, h = self.intr.width, self.intr.height
         rgb = np.frombuffer(self._fbo.read(components=3, alignment=1), np.uint8)
         zid = np.frombuffer(self._fbo.read(components=2, attachment=1, dtype="f4"), np.float32)
@@ -492,7 +502,7 @@ class Renderer:
         """
         self._check_scene()
         assert self._td_vao is not None
-        tile = min(self._max_fb, TOPDOWN_TILE)
+        tile = min(self._max_fb, self.topdown_tile)
         tw, th = min(geom.cols, tile), min(geom.rows, tile)
         if (tw, th) != self._td_size:
             if self._td_fbo is not None:
@@ -522,7 +532,7 @@ class Renderer:
                 self._td_fbo.use()
                 self._td_fbo.viewport = (0, 0, nc, nr)
                 self._td_fbo.clear(_EMPTY_Z, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, nc, nr))
-                self._draw(self._td_vao, self._top_down)
+                self._draw(self._td_vao, np.flatnonzero(self._top_down))
                 raw = self._td_fbo.read(viewport=(0, 0, nc, nr), components=2, dtype="f4")
                 zid = np.frombuffer(raw, np.float32).reshape(nr, nc, 2)  # GL row 0 = map row r0
                 inst[r0 : r0 + nr, c0 : c0 + nc] = zid[:, :, 1].astype(np.uint16)

@@ -22,6 +22,8 @@ from sim.placement import AGENT_RADIUS_M, Placement
 __all__ = ["Action", "Pose2D", "TourConfig", "WalkableGrid", "camera_pose", "plan_tour"]
 
 GRID_M = 0.05
+COLLISION_RADIUS_M = 0.12  # the walker's body; paths are planned with AGENT_RADIUS_M
+MAX_LEG_M = 0.6  # the walker re-aims at least this often
 
 
 class Action(enum.Enum):
@@ -39,8 +41,12 @@ class TourConfig:
     jitter: bool = False  # small head jitter (pitch, roll, height)
     jitter_deg: float = 1.0
     jitter_m: float = 0.01
-    m2_per_viewpoint: float = 9.0
-    max_viewpoints_per_room: int = 4
+    m2_per_viewpoint: float = 4.5
+    min_viewpoints: int = 20  # per house: keeps tours at about 1,000 to 3,000 steps
+    max_viewpoints: int = 44
+    max_viewpoints_per_room: int = 10
+    max_steps: int = 3000
+    viewpoint_spacing_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -160,6 +166,8 @@ def _viewpoints(grid: WalkableGrid, house: House, cfg: TourConfig,
                 rng: np.random.Generator) -> list[list[tuple[int, int]]]:
     """Per room, a few free cells far from obstacles and from each other."""
     out = []
+    total = int(np.clip(round(house.area_m2 / cfg.m2_per_viewpoint), cfg.min_viewpoints,
+                        cfg.max_viewpoints))
     for room in house.rooms:
         r = room.rect
         r0, c0 = grid.cell(r.x0, r.y0)
@@ -169,14 +177,14 @@ def _viewpoints(grid: WalkableGrid, house: House, cfg: TourConfig,
         if rs.size == 0:
             out.append([])
             continue
-        k = int(np.clip(round(r.area / cfg.m2_per_viewpoint), 1, cfg.max_viewpoints_per_room))
+        k = int(np.clip(round(total * r.area / house.area_m2), 1, cfg.max_viewpoints_per_room))
         pts = np.stack([rs + r0, cs + c0], axis=1)
         score = grid.clearance[pts[:, 0], pts[:, 1]] + rng.uniform(0, 0.05, len(pts))
         chosen = [pts[int(np.argmax(score))]]
         for _ in range(k - 1):
             d = np.min([np.hypot(*(pts - q).T) for q in chosen], axis=0) * GRID_M
             cand = d + 0.5 * grid.clearance[pts[:, 0], pts[:, 1]]
-            if d.max() < 1.2:
+            if d.max() < cfg.viewpoint_spacing_m:
                 break
             chosen.append(pts[int(np.argmax(cand))])
         out.append([(int(p[0]), int(p[1])) for p in chosen])
@@ -200,7 +208,7 @@ class _Walker:
     """Turns and forward steps toward targets, recording every pose."""
 
     def __init__(self, grid: WalkableGrid, cfg: TourConfig, pose: Pose2D) -> None:
-        self.grid = grid
+        self.grid = grid  # collision space (a smaller radius than the planner's)
         self.cfg = cfg
         self.turn = math.radians(cfg.turn_deg)
         self.k = int(round(pose.heading / self.turn))  # heading = k * turn exactly
@@ -245,12 +253,23 @@ class _Walker:
         return True
 
 
+def _legs(grid: WalkableGrid, waypoints: list[tuple[int, int]]) -> list[tuple[float, float]]:
+    """Waypoints in metres with long segments cut into legs of at most ``MAX_LEG_M``."""
+    out: list[tuple[float, float]] = []
+    for a, b in zip(waypoints, waypoints[1:], strict=False):
+        (ax, ay), (bx, by) = grid.point(*a), grid.point(*b)
+        n = max(1, math.ceil(math.hypot(bx - ax, by - ay) / MAX_LEG_M))
+        out.extend((ax + (bx - ax) * k / n, ay + (by - ay) * k / n) for k in range(1, n + 1))
+    return out
+
+
 def plan_tour(
     house: House, placements: list[Placement], rng: np.random.Generator, cfg: TourConfig | None = None
 ) -> tuple[list[Pose2D], list[Action]]:
     """Poses (one per step, the first before any action) and the actions between them."""
     cfg = cfg or TourConfig()
     grid = WalkableGrid(house, placements, AGENT_RADIUS_M)
+    collide = WalkableGrid(house, placements, COLLISION_RADIUS_M)
     views = _viewpoints(grid, house, cfg, rng)
     start_room = max(house.rooms, key=lambda r: (r.type.value == "hall", r.rect.area)).index
     order = _room_order(house, start_room)
@@ -258,7 +277,7 @@ def plan_tour(
     if not targets:
         raise ValueError(f"house {house.seed} has no walkable viewpoint")
     sx, sy = grid.point(*targets[0])
-    walker = _Walker(grid, cfg, Pose2D(sx, sy, float(rng.uniform(0, 2 * math.pi))))
+    walker = _Walker(collide, cfg, Pose2D(sx, sy, float(rng.uniform(0, 2 * math.pi))))
     for target in targets:
         for _attempt in range(4):
             here = grid.cell(walker.x, walker.y)
@@ -268,14 +287,17 @@ def plan_tour(
             if path is None:
                 break
             ok = True
-            for wp in grid.simplify(path)[1:]:
-                if not walker.walk_to(*grid.point(*wp)):
+            for wp in _legs(grid, grid.simplify(path)):
+                if not walker.walk_to(*wp):
                     ok = False
                     break
             if ok:
                 break
         walker.look_around()
-    return walker.poses, walker.actions
+        if len(walker.actions) >= cfg.max_steps:
+            break
+    n = cfg.max_steps
+    return walker.poses[: n + 1], walker.actions[:n]
 
 
 def camera_pose(p: Pose2D, cfg: TourConfig, rng: np.random.Generator | None = None) -> np.ndarray:

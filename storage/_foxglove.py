@@ -37,10 +37,6 @@ _PROTO_CLASSES: dict[str, Any] = {
     SCHEMA_FRAME_TRANSFORM: FrameTransform,
 }
 
-# JSON encodings: (schema encoding, message encoding)
-PROTOBUF = ("protobuf", "protobuf")
-JSON = ("jsonschema", "json")
-
 
 class MessageDecodeError(ValueError):
     """A message that does not decode under its schema."""
@@ -90,8 +86,10 @@ def _obj(title: str, props: dict[str, dict], desc: str) -> dict:
 
 _TIME = _obj(
     "time",
-    {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0,
-                                                        "maximum": 999_999_999}},
+    {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
     "Timestamp of the message",
 )
 _BYTES = {"type": "string", "contentEncoding": "base64"}
@@ -131,9 +129,7 @@ _JSON_SCHEMAS: dict[str, dict[str, Any]] = {
         "translation": _obj(
             "foxglove.Vector3", {k: _num(k) for k in "xyz"}, "Translation component"
         ),
-        "rotation": _obj(
-            "foxglove.Quaternion", {k: _num(k) for k in "xyzw"}, "Rotation component"
-        ),
+        "rotation": _obj("foxglove.Quaternion", {k: _num(k) for k in "xyzw"}, "Rotation component"),
     },
 }
 
@@ -209,7 +205,9 @@ def _json_stamp(obj: dict[str, Any]) -> int:
 def _decode_json(name: str, data: bytes) -> dict[str, Any]:
     obj = json.loads(data)
     if not isinstance(obj, dict):
-        raise MessageDecodeError(f"a {name} JSON message must be an object, got {type(obj).__name__}")
+        raise MessageDecodeError(
+            f"a {name} JSON message must be an object, got {type(obj).__name__}"
+        )
     out: dict[str, Any] = {"stamp_ns": _json_stamp(obj)}
     if name == SCHEMA_COMPRESSED_IMAGE:
         out.update(data=_b64(obj.get("data", ""), "data"), format=str(obj.get("format", "")))
@@ -243,14 +241,15 @@ def _decode_json(name: str, data: bytes) -> dict[str, Any]:
 def _decode_protobuf(name: str, data: bytes) -> dict[str, Any]:
     msg = _PROTO_CLASSES[name]()
     msg.ParseFromString(data)
-    out: dict[str, Any] = {
-        "stamp_ns": msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
-    }
+    out: dict[str, Any] = {"stamp_ns": msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos}
     if name == SCHEMA_COMPRESSED_IMAGE:
         out.update(data=msg.data, format=msg.format)
     elif name == SCHEMA_RAW_IMAGE:
         out.update(
-            width=msg.width, height=msg.height, encoding=msg.encoding, step=msg.step,
+            width=msg.width,
+            height=msg.height,
+            encoding=msg.encoding,
+            step=msg.step,
             data=msg.data,
         )
     elif name == SCHEMA_CALIBRATION:

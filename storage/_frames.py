@@ -65,8 +65,10 @@ def _raw_pixels(msg: dict[str, Any], dtype: str, channels: int, what: str) -> np
     step = msg["step"] or w * item
     data = msg["data"]
     if h <= 0 or w <= 0 or step < w * item or len(data) < step * (h - 1) + w * item:
-        raise InvalidTour(f"{what}: {msg['encoding']} image {w}x{h} step {step} "
-                          f"does not fit its {len(data)} bytes")
+        raise InvalidTour(
+            f"{what}: {msg['encoding']} image {w}x{h} step {step} "
+            f"does not fit its {len(data)} bytes"
+        )
     rows = np.frombuffer(data, np.uint8)[: step * h]
     if rows.size < step * h:  # the last row may lack its padding
         rows = np.concatenate([rows, np.zeros(step * h - rows.size, np.uint8)])
@@ -127,12 +129,11 @@ class _Track:
 
     def nearest(self, t: int, tol: int) -> tuple[int, int, str, dict[str, Any]] | None:
         i = bisect.bisect_left(self.stamps, t)
-        best = None
-        for j in (i - 1, i):
-            if 0 <= j < len(self.stamps) and abs(self.stamps[j] - t) <= tol:
-                if best is None or abs(self.stamps[j] - t) < abs(self.stamps[best] - t):
-                    best = j
-        return None if best is None else self.items[best]
+        near = [j for j in (i - 1, i) if 0 <= j < len(self.stamps)]
+        if not near:
+            return None
+        best = min(near, key=lambda j: abs(self.stamps[j] - t))
+        return self.items[best] if abs(self.stamps[best] - t) <= tol else None
 
     def before(self, t: int, inclusive: bool) -> tuple[int, int, str, dict[str, Any]] | None:
         i = (bisect.bisect_right if inclusive else bisect.bisect_left)(self.stamps, t)
@@ -173,13 +174,18 @@ class FrameAssembler:
         try:
             msg = _foxglove.decode(schema, encoding, message.data)
         except _foxglove.MessageDecodeError as e:
-            raise InvalidTour(f"message on {topic} at log_time {message.log_time} does not decode "
-                              f"as {schema} ({encoding}): {e}") from None
+            raise InvalidTour(
+                f"message on {topic} at log_time {message.log_time} does not decode "
+                f"as {schema} ({encoding}): {e}"
+            ) from None
         if topic == POSE_TOPIC and (msg["parent_frame_id"], msg["child_frame_id"]) != (
-            WORLD_FRAME, CAMERA_FRAME
+            WORLD_FRAME,
+            CAMERA_FRAME,
         ):
-            self.ignored[f"{topic} {msg['parent_frame_id']!r}->{msg['child_frame_id']!r} "
-                         f"(want {WORLD_FRAME!r}->{CAMERA_FRAME!r})"] += 1
+            self.ignored[
+                f"{topic} {msg['parent_frame_id']!r}->{msg['child_frame_id']!r} "
+                f"(want {WORLD_FRAME!r}->{CAMERA_FRAME!r})"
+            ] += 1
             return
         stamp = msg["stamp_ns"] or message.log_time
         self.seen[topic] += 1
@@ -220,8 +226,9 @@ class FrameAssembler:
             return None
         a = (t - p0[0]) / (p1[0] - p0[0])
         m0, m1 = p0[3], p1[3]
-        return interpolate_pose(m0["translation"], m0["rotation"], m1["translation"],
-                                m1["rotation"], a)
+        return interpolate_pose(
+            m0["translation"], m0["rotation"], m1["translation"], m1["rotation"], a
+        )
 
     def _frame(self, color: tuple[int, int, str, dict[str, Any]]) -> tuple | None:
         """(index, stamp_ns, rgb, depth_m, intr, c2w, instances) or None (skipped)."""
@@ -236,8 +243,9 @@ class FrameAssembler:
         except ValueError as e:
             return self._skip(f"bad pose: {e}", t)
         if c2w is None:
-            return self._skip(f"no pose at that stamp nor neighbours within "
-                              f"{self.gap / 1e6:g} ms", t)
+            return self._skip(
+                f"no pose at that stamp nor neighbours within {self.gap / 1e6:g} ms", t
+            )
         calib = self.tracks[CALIBRATION_TOPIC].before(t + self.tol, inclusive=True)
         calib = calib or self.tracks[CALIBRATION_TOPIC].after(t)
         if calib is None:
@@ -248,8 +256,11 @@ class FrameAssembler:
         h, w = rgb.shape[:2]
         c = calib[3]
         if depth_m.shape != (h, w) or (c["width"], c["height"]) != (w, h) or len(c["K"]) != 9:
-            return self._skip(f"sizes disagree: colour {w}x{h}, depth {depth_m.shape[::-1]}, "
-                              f"calibration {c['width']}x{c['height']} with {len(c['K'])} K", t)
+            return self._skip(
+                f"sizes disagree: colour {w}x{h}, depth {depth_m.shape[::-1]}, "
+                f"calibration {c['width']}x{c['height']} with {len(c['K'])} K",
+                t,
+            )
         k = c["K"]
         intr = Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), w, h)
         inst_msg = self.tracks[GT_INSTANCES_TOPIC].nearest(t, self.tol)
@@ -257,8 +268,9 @@ class FrameAssembler:
         if inst_msg is not None:
             instances = _decode_instances(inst_msg[2], inst_msg[3], f"{GT_INSTANCES_TOPIC} {where}")
             if instances.shape != (h, w):
-                raise InvalidTour(f"{GT_INSTANCES_TOPIC} {where} is {instances.shape}, "
-                                  f"colour is {(h, w)}")
+                raise InvalidTour(
+                    f"{GT_INSTANCES_TOPIC} {where} is {instances.shape}, colour is {(h, w)}"
+                )
         return (index, t, rgb, depth_m.astype(np.float32), intr, c2w, instances)
 
     def skip_summary(self) -> str:

@@ -20,14 +20,14 @@ from typing import IO, Any, BinaryIO
 import lz4.frame
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import McapError, RecordLengthLimitExceeded
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, McapRecord, Message, Schema
+from mcap.records import Attachment, Channel, Chunk, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from storage.exceptions import InvalidTour
 
-__all__ = ["DEFAULT_MAX_CHUNK_BYTES", "Source", "iter_records"]
+__all__ = ["DEFAULT_MAX_CHUNK_BYTES", "Census", "Source", "iter_records"]
 
 log = logging.getLogger(__name__)
 
@@ -217,6 +217,8 @@ def iter_records(
                 return
             except InvalidTour:
                 raise
+            except RecordLengthLimitExceeded as e:
+                raise InvalidTour(f"refused near byte {reader.offset}: {e}") from e
             except PARSE_ERRORS as e:
                 detail = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
                 if not reader.at_eof:
@@ -234,3 +236,48 @@ def iter_records(
                     state["truncated"] = reader.offset
                 return
             yield from inner
+
+
+class Census:
+    """What a walk over a file saw: channels, schemas, counts, metadata, attachments."""
+
+    def __init__(self) -> None:
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.counts: dict[int, int] = {}
+        self.metadata: list[str] = []
+        self.attachments: list[str] = []
+
+    def add(self, record: Any) -> None:
+        if isinstance(record, Message):
+            self.counts[record.channel_id] = self.counts.get(record.channel_id, 0) + 1
+        elif isinstance(record, Channel):
+            self.channels[record.id] = record
+        elif isinstance(record, Schema):
+            self.schemas[record.id] = record
+        elif isinstance(record, Metadata):
+            self.metadata.append(record.name)
+        elif isinstance(record, Attachment):
+            self.attachments.append(record.name)
+
+    def topics(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for cid, ch in self.channels.items():
+            schema = self.schemas.get(ch.schema_id)
+            entry = out.setdefault(ch.topic, {"messages": 0})
+            entry["messages"] += self.counts.get(cid, 0)
+            entry.update(
+                schema=schema.name if schema else "",
+                message_encoding=ch.message_encoding,
+                schema_encoding=schema.encoding if schema else "",
+            )
+        return out
+
+    def describe(self) -> str:
+        topics = self.topics()
+        if not topics:
+            return "no topics"
+        return ", ".join(
+            f"{t} ({v['schema'] or 'no schema'}, {v['message_encoding']}, {v['messages']} messages)"
+            for t, v in sorted(topics.items())
+        )

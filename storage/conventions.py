@@ -85,7 +85,7 @@ class Intrinsics:
         return cls(f, f, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802 - the usual name
+    def K(self) -> np.ndarray:
         """(3, 3) float64 camera matrix."""
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], np.float64)
 

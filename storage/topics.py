@@ -12,9 +12,10 @@ __all__ = [
     "COLOR_TOPIC",
     "DEPTH_TOPIC",
     "GT_INSTANCES_TOPIC",
-    "INSTANCE_MAP_ATTACHMENT",
     "INSTANCES_ATTACHMENT",
+    "INSTANCE_MAP_ATTACHMENT",
     "MAP_METADATA",
+    "OBSERVED_MAP_ATTACHMENT",
     "POSE_TOPIC",
     "QUESTIONS_ATTACHMENT",
     "SCHEMA_CALIBRATION",
@@ -47,3 +48,4 @@ SEMANTIC_MAP_ATTACHMENT = "gt/semantic_map.png"
 INSTANCE_MAP_ATTACHMENT = "gt/instance_map.png"
 INSTANCES_ATTACHMENT = "gt/instances.json"
 QUESTIONS_ATTACHMENT = "gt/questions.json"
+OBSERVED_MAP_ATTACHMENT = "gt/observed_map.png"  # uint8 0/1, cells the tour observed

@@ -17,13 +17,13 @@ from typing import Any, BinaryIO
 
 import cv2
 import numpy as np
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Message, Metadata
 from mcap.writer import CompressionType, Writer
 
 from storage import _foxglove
 from storage._frames import FrameAssembler, decode_image_gray16
 from storage._geometry import matrix_to_quaternion
-from storage._mcapstream import DEFAULT_MAX_CHUNK_BYTES, Source, iter_records
+from storage._mcapstream import DEFAULT_MAX_CHUNK_BYTES, Census, Source, iter_records
 from storage.conventions import Intrinsics, MapGeometry
 from storage.exceptions import InvalidTour
 from storage.topics import (
@@ -35,6 +35,7 @@ from storage.topics import (
     INSTANCE_MAP_ATTACHMENT,
     INSTANCES_ATTACHMENT,
     MAP_METADATA,
+    OBSERVED_MAP_ATTACHMENT,
     POSE_TOPIC,
     QUESTIONS_ATTACHMENT,
     SCHEMA_CALIBRATION,
@@ -105,7 +106,8 @@ class GroundTruth:
     """Simulator ground truth stored beside the frames (the service must not need it).
 
     semantic_map: (rows, cols) uint8 class ids (0 = void, CATEGORIES order + 1);
-    instance_map: (rows, cols) uint16 instance ids; instances: id -> {category, model, name, ...}.
+    instance_map: (rows, cols) uint16 instance ids; instances: id -> {category, model, name, ...};
+    observed_map: (rows, cols) bool, the cells the tour's depth observed (None when not stored).
     """
 
     geom: MapGeometry
@@ -114,16 +116,17 @@ class GroundTruth:
     instances: dict[int, dict] = field(default_factory=dict)
     questions: list[dict] = field(default_factory=list)
     tour_meta: dict[str, str] = field(default_factory=dict)
+    observed_map: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------------------
 # writing
 
 
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
+def _encode(ext: str, img: np.ndarray, params: list[int] | None = None) -> bytes:
+    ok, buf = cv2.imencode(ext, img, params or [])
     if not ok:
-        raise ValueError(f"cannot encode a {img.dtype} {img.shape} image as png")
+        raise ValueError(f"cannot encode a {img.dtype} {img.shape} image as {ext}")
     return buf.tobytes()
 
 
@@ -159,8 +162,9 @@ class TourWriter:
         self._calib_every = calibration_every_frame
         self._own = isinstance(out, (str, Path))
         self._file: BinaryIO = open(out, "wb") if self._own else out  # type: ignore[arg-type]  # noqa: SIM115
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
-                              enable_crcs=True)
+        self._writer = Writer(
+            self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=True
+        )
         self._writer.start(profile="", library=LIBRARY)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -186,9 +190,13 @@ class TourWriter:
 
     def _put(self, topic: str, schema: str, fields: dict[str, Any], seq: int) -> None:
         stamp = fields["stamp_ns"]
-        self._writer.add_message(self._channel(topic, schema), log_time=stamp,
-                                 data=_foxglove.encode(schema, fields, self._json),
-                                 publish_time=stamp, sequence=seq)
+        self._writer.add_message(
+            self._channel(topic, schema),
+            log_time=stamp,
+            data=_foxglove.encode(schema, fields, self._json),
+            publish_time=stamp,
+            sequence=seq,
+        )
 
     def write_frame(self, frame: TourFrame) -> None:
         """Append one frame; stamps must increase strictly. Raises ValueError on bad arrays."""
@@ -200,7 +208,11 @@ class TourWriter:
             raise ValueError(f"depth_m must be ({h}, {w}), got {depth.shape}")
         c2w = np.asarray(frame.c2w, np.float64)
         rot = c2w[:3, :3] if c2w.shape == (4, 4) else None
-        if rot is None or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
+        if (
+            rot is None
+            or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-6)
+            or np.linalg.det(rot) < 0
+        ):
             raise ValueError(f"c2w must be a (4, 4) rigid transform, got {c2w.tolist()}")
         stamp, seq = int(frame.stamp_ns), int(frame.index) & 0xFFFFFFFF
         if stamp < 0 or (self._last_stamp is not None and stamp <= self._last_stamp):
@@ -225,12 +237,16 @@ class TourWriter:
         else:
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
             if self._color_format is ColorFormat.JPEG:
-                ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality])
-                data = buf.tobytes()
+                quality = [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality]
+                data = _encode(".jpg", bgr, quality)
             else:
-                data = _png(bgr)
-            self._put(COLOR_TOPIC, SCHEMA_COMPRESSED_IMAGE,
-                      {**base, "data": data, "format": self._color_format.value}, seq)
+                data = _encode(".png", bgr)
+            self._put(
+                COLOR_TOPIC,
+                SCHEMA_COMPRESSED_IMAGE,
+                {**base, "data": data, "format": self._color_format.value},
+                seq,
+            )
 
         if self._depth_encoding == "16UC1":
             ddata, step = depth_to_mm(depth).tobytes(), 2 * w
@@ -265,8 +281,10 @@ class TourWriter:
         g = gt.geom
         shape = (g.rows, g.cols)
         if gt.semantic_map.shape != shape or gt.instance_map.shape != shape:
-            raise ValueError(f"maps must be {shape}, got semantic {gt.semantic_map.shape}, "
-                             f"instance {gt.instance_map.shape}")
+            raise ValueError(
+                f"maps must be {shape}, got semantic {gt.semantic_map.shape}, "
+                f"instance {gt.instance_map.shape}"
+            )
         self.write_metadata(MAP_METADATA, {
             "origin_x": repr(float(g.origin_x)), "origin_y": repr(float(g.origin_y)),
             "cell_m": repr(float(g.cell_m)), "rows": str(g.rows), "cols": str(g.cols),
@@ -274,15 +292,33 @@ class TourWriter:
         if gt.tour_meta:
             self.write_metadata(TOUR_METADATA, gt.tour_meta)
         t = self._last_stamp or 0
-        for name, media, data in (
-            (SEMANTIC_MAP_ATTACHMENT, "image/png", _png(gt.semantic_map.astype(np.uint8))),
-            (INSTANCE_MAP_ATTACHMENT, "image/png", _png(gt.instance_map.astype(np.uint16))),
-            (INSTANCES_ATTACHMENT, "application/json",
-             json.dumps({str(k): v for k, v in sorted(gt.instances.items())}).encode()),
+        attachments = [
+            (
+                SEMANTIC_MAP_ATTACHMENT,
+                "image/png",
+                _encode(".png", gt.semantic_map.astype(np.uint8)),
+            ),
+            (
+                INSTANCE_MAP_ATTACHMENT,
+                "image/png",
+                _encode(".png", gt.instance_map.astype(np.uint16)),
+            ),
+            (
+                INSTANCES_ATTACHMENT,
+                "application/json",
+                json.dumps({str(k): v for k, v in sorted(gt.instances.items())}).encode(),
+            ),
             (QUESTIONS_ATTACHMENT, "application/json", json.dumps(gt.questions).encode()),
-        ):
-            self._writer.add_attachment(create_time=0, log_time=t, name=name, media_type=media,
-                                        data=data)
+        ]
+        if gt.observed_map is not None:
+            if gt.observed_map.shape != shape:
+                raise ValueError(f"observed_map must be {shape}, got {gt.observed_map.shape}")
+            png = _encode(".png", gt.observed_map.astype(np.uint8))
+            attachments.append((OBSERVED_MAP_ATTACHMENT, "image/png", png))
+        for name, media, data in attachments:
+            self._writer.add_attachment(
+                create_time=0, log_time=t, name=name, media_type=media, data=data
+            )
 
     def close(self) -> None:
         """Write the summary and footer; closes the file when the writer opened it."""
@@ -298,46 +334,6 @@ class TourWriter:
 
 # ---------------------------------------------------------------------------------------------
 # reading
-
-
-class _Census:
-    """What a walk over a file saw: channels, schemas, counts, metadata, attachments."""
-
-    def __init__(self) -> None:
-        self.schemas: dict[int, Schema] = {}
-        self.channels: dict[int, Channel] = {}
-        self.counts: dict[int, int] = {}
-        self.metadata: list[str] = []
-        self.attachments: list[str] = []
-
-    def add(self, record: Any) -> None:
-        if isinstance(record, Message):
-            self.counts[record.channel_id] = self.counts.get(record.channel_id, 0) + 1
-        elif isinstance(record, Channel):
-            self.channels[record.id] = record
-        elif isinstance(record, Schema):
-            self.schemas[record.id] = record
-        elif isinstance(record, Metadata):
-            self.metadata.append(record.name)
-        elif isinstance(record, Attachment):
-            self.attachments.append(record.name)
-
-    def topics(self) -> dict[str, dict[str, Any]]:
-        out: dict[str, dict[str, Any]] = {}
-        for cid, ch in self.channels.items():
-            schema = self.schemas.get(ch.schema_id)
-            entry = out.setdefault(ch.topic, {"messages": 0})
-            entry["messages"] += self.counts.get(cid, 0)
-            entry.update(schema=schema.name if schema else "", message_encoding=ch.message_encoding,
-                         schema_encoding=schema.encoding if schema else "")
-        return out
-
-    def describe(self) -> str:
-        topics = self.topics()
-        if not topics:
-            return "no topics"
-        return ", ".join(f"{t} ({v['schema'] or 'no schema'}, {v['message_encoding']}, "
-                         f"{v['messages']} messages)" for t, v in sorted(topics.items()))
 
 
 def read_frames(
@@ -356,26 +352,35 @@ def read_frames(
     apart, the latest calibration. Frames lacking depth, pose or calibration are skipped with a
     warning; a file with no usable frame raises InvalidTour naming what it holds.
     """
-    census = _Census()
+    census = Census()
     asm = FrameAssembler(int(tolerance_s * 1e9), int(max_pose_gap_s * 1e9))
     state: dict[str, Any] = {}
-    for record in iter_records(src, validate_crcs=validate_crcs, allow_truncated=allow_truncated,
-                               max_chunk_bytes=max_chunk_bytes, state=state):
+    for record in iter_records(
+        src,
+        validate_crcs=validate_crcs,
+        allow_truncated=allow_truncated,
+        max_chunk_bytes=max_chunk_bytes,
+        state=state,
+    ):
         census.add(record)
         if isinstance(record, Message):
             ch = census.channels.get(record.channel_id)
             if ch is None:
                 raise InvalidTour(f"message on unknown channel id {record.channel_id}")
             schema = census.schemas.get(ch.schema_id)
-            for fields in asm.add(ch.topic, schema.name if schema else "", ch.message_encoding,
-                                  record):
+            for fields in asm.add(
+                ch.topic, schema.name if schema else "", ch.message_encoding, record
+            ):
                 yield TourFrame(*fields)
     for fields in asm.finish():
         yield TourFrame(*fields)
     asm.log_skips()
     if asm.emitted == 0:
-        missing = [t for t in (COLOR_TOPIC, DEPTH_TOPIC, POSE_TOPIC, CALIBRATION_TOPIC)
-                   if asm.seen.get(t, 0) == 0]
+        missing = [
+            t
+            for t in (COLOR_TOPIC, DEPTH_TOPIC, POSE_TOPIC, CALIBRATION_TOPIC)
+            if asm.seen.get(t, 0) == 0
+        ]
         raise InvalidTour(
             f"no usable frames; topics found: {census.describe()}; "
             f"missing or unusable: {', '.join(missing) or 'none'}; {asm.skip_summary()}"
@@ -387,7 +392,9 @@ def _metadata_float(meta: dict[str, str], key: str) -> float:
     try:
         return float(meta[key])
     except (KeyError, ValueError):
-        raise InvalidTour(f"{MAP_METADATA} has {key}={meta.get(key)!r}, expected a number") from None
+        raise InvalidTour(
+            f"{MAP_METADATA} has {key}={meta.get(key)!r}, expected a number"
+        ) from None
 
 
 def read_ground_truth(
@@ -400,8 +407,13 @@ def read_ground_truth(
     """The simulator ground truth of a tour file, or None when it has no ``emqa.map``."""
     meta: dict[str, dict[str, str]] = {}
     att: dict[str, bytes] = {}
-    for record in iter_records(src, validate_crcs=validate_crcs, allow_truncated=allow_truncated,
-                               max_chunk_bytes=max_chunk_bytes, decode_chunks=False):
+    for record in iter_records(
+        src,
+        validate_crcs=validate_crcs,
+        allow_truncated=allow_truncated,
+        max_chunk_bytes=max_chunk_bytes,
+        decode_chunks=False,
+    ):
         if isinstance(record, Metadata):
             meta.setdefault(record.name, {}).update(record.metadata)
         elif isinstance(record, Attachment):
@@ -411,21 +423,30 @@ def read_ground_truth(
     m = meta[MAP_METADATA]
     axes = (m.get("rows_axis", "+y"), m.get("cols_axis", "+x"), m.get("up", "z"))
     if axes != ("+y", "+x", "z"):
-        raise InvalidTour(f"{MAP_METADATA} declares rows_axis, cols_axis, up = {axes}; "
-                          "only ('+y', '+x', 'z') is supported")
-    geom = MapGeometry(_metadata_float(m, "origin_x"), _metadata_float(m, "origin_y"),
-                       _metadata_float(m, "cell_m"), int(_metadata_float(m, "rows")),
-                       int(_metadata_float(m, "cols")))
+        raise InvalidTour(
+            f"{MAP_METADATA} declares rows_axis, cols_axis, up = {axes}; "
+            "only ('+y', '+x', 'z') is supported"
+        )
+    geom = MapGeometry(
+        _metadata_float(m, "origin_x"),
+        _metadata_float(m, "origin_y"),
+        _metadata_float(m, "cell_m"),
+        int(_metadata_float(m, "rows")),
+        int(_metadata_float(m, "cols")),
+    )
     missing = [n for n in (SEMANTIC_MAP_ATTACHMENT, INSTANCE_MAP_ATTACHMENT) if n not in att]
     if missing:
-        raise InvalidTour(f"{MAP_METADATA} present but attachments {missing} missing; "
-                          f"found {sorted(att)}")
+        raise InvalidTour(
+            f"{MAP_METADATA} present but attachments {missing} missing; found {sorted(att)}"
+        )
     maps = []
     for name, dtype in ((SEMANTIC_MAP_ATTACHMENT, np.uint8), (INSTANCE_MAP_ATTACHMENT, np.uint16)):
         img = decode_image_gray16(att[name], name)
         if img.shape != (geom.rows, geom.cols) or img.dtype != dtype:
-            raise InvalidTour(f"{name} is {img.shape} {img.dtype}, expected "
-                              f"({geom.rows}, {geom.cols}) {np.dtype(dtype)}")
+            raise InvalidTour(
+                f"{name} is {img.shape} {img.dtype}, expected "
+                f"({geom.rows}, {geom.cols}) {np.dtype(dtype)}"
+            )
         maps.append(img)
     try:
         instances = {int(k): v for k, v in json.loads(att.get(INSTANCES_ATTACHMENT, b"{}")).items()}
@@ -434,8 +455,18 @@ def read_ground_truth(
         raise InvalidTour(f"bad ground-truth JSON attachment: {type(e).__name__}: {e}") from None
     if not isinstance(questions, list):
         raise InvalidTour(f"{QUESTIONS_ATTACHMENT} holds a {type(questions).__name__}, not a list")
-    return GroundTruth(geom, maps[0], maps[1], instances, questions,
-                       dict(meta.get(TOUR_METADATA, {})))
+    observed = None
+    if OBSERVED_MAP_ATTACHMENT in att:
+        observed = decode_image_gray16(att[OBSERVED_MAP_ATTACHMENT], OBSERVED_MAP_ATTACHMENT)
+        if observed.shape != (geom.rows, geom.cols):
+            raise InvalidTour(
+                f"{OBSERVED_MAP_ATTACHMENT} is {observed.shape}, "
+                f"expected ({geom.rows}, {geom.cols})"
+            )
+        observed = observed > 0
+    return GroundTruth(
+        geom, maps[0], maps[1], instances, questions, dict(meta.get(TOUR_METADATA, {})), observed
+    )
 
 
 def read_summary(
@@ -446,17 +477,23 @@ def read_summary(
     Tolerant: reads what it can and reports a cut or corrupt file in ``error`` (``complete``
     False) rather than raising; only a file that is not MCAP at all raises InvalidTour.
     """
-    census = _Census()
+    census = Census()
     error: str | None = None
     n = 0
     try:
-        for record in iter_records(src, validate_crcs=validate_crcs,
-                                   max_chunk_bytes=max_chunk_bytes):
+        for record in iter_records(
+            src, validate_crcs=validate_crcs, max_chunk_bytes=max_chunk_bytes
+        ):
             census.add(record)
             n += 1
     except InvalidTour as e:
         if n == 0:
             raise
         error = e.reason
-    return {"topics": census.topics(), "metadata": census.metadata,
-            "attachments": census.attachments, "complete": error is None, "error": error}
+    return {
+        "topics": census.topics(),
+        "metadata": census.metadata,
+        "attachments": census.attachments,
+        "complete": error is None,
+        "error": error,
+    }

@@ -88,3 +88,24 @@ def test_intervals_are_inclusive_runs():
     """test that sorted steps become inclusive runs."""
     assert intervals(np.array([1, 2, 3, 7, 9, 10])) == [[1, 3], [7, 7], [9, 10]]
     assert intervals(np.array([], np.int64)) == []
+
+
+def test_short_tours_crop_the_map_and_keep_step_windows():
+    """test that a short tour is a window of steps on a crop centred on what it observed."""
+    from sim.short_tours import cut_short_tours
+    from storage.conventions import MapGeometry
+
+    geom = MapGeometry(0.0, 0.0, 0.02, 400, 500)
+    inst = np.zeros((400, 500), np.uint16)
+    inst[300:310, 400:410] = 1  # a plant far from everything else
+    inst[10:20, 10:20] = 2
+    cells = [np.array([r * 500 + c for r in range(300, 310) for c in range(400, 410)])] * 30
+    tours = cut_short_tours(cells, inst, geom, {1: "plant", 2: "bed"}, np.random.default_rng(0),
+                            count=3, length=20)
+    assert len(tours) == 3
+    for t in tours:
+        assert t.instance_map.shape == (250, 250) and len(t.observed) == 20
+        assert (t.instance_map == 1).sum() == 100 and (t.instance_map == 2).sum() == 0
+        assert abs(t.geom.origin_x - t.col0 * 0.02) < 1e-9
+        assert [q["category"] for q in t.questions] == ["plant"]
+        assert t.questions[0]["seen"]["1"] == [[0, 19]]

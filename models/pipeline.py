@@ -1,0 +1,266 @@
+"""The stages composed for the service and the evaluator: encode, project, update, answer.
+
+A tour's state is a `SceneMemory`; `Pipeline.update_memory` takes frames in any batching (the
+encoder runs in batches of ``encode_batch``, the GRU frame by frame), growing the map to cover
+what the frames see, so a whole tour in one call equals frame-by-frame calls. `Pipeline.answer`
+runs the question encoder and the LingUNet on the memory (+ temporal channels) and gives answer
+probabilities per cell, zero on cells never observed; `egocentric_mask` carries a top-down answer
+to a frame's pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models._checkpoint import config_from_dict
+from models.encoder import EncoderConfig, RGBDEncoder
+from models.lingunet import LingUNet, LingUNetConfig
+from models.memory import GROW_BLOCK_CELLS, MemoryConfig, SceneMemory, SceneMemoryModel
+from models.projection import (
+    MAX_ABOVE_CAMERA_M,
+    Projection,
+    downsample_depth,
+    frame_points,
+    project,
+    valid_extent,
+)
+from models.question import QuestionEncoder
+from models.temporal import N_SEGMENTS
+from storage.conventions import CELL_M, Intrinsics, MapGeometry
+
+__all__ = ["Frames", "OutputSpace", "Pipeline", "PipelineConfig", "egocentric_lookup"]
+
+CHECKPOINT_FILES = {
+    "encoder": "encoder.safetensors",
+    "memory_model": "memory.safetensors",
+    "lingunet": "lingunet.safetensors",
+    "question_encoder": "question.safetensors",
+}
+PIPELINE_FILE = "pipeline.json"
+
+
+class OutputSpace(StrEnum):
+    TOPDOWN = "topdown"
+    EGOCENTRIC = "egocentric"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """use_temporal: feed the 20 temporal channels to the LingUNet ("Ours+temporal");
+    max_depth_m: depth beyond it is ignored (None: keep all); grow_block_cells: map growth step."""
+
+    use_temporal: bool = True
+    n_segments: int = N_SEGMENTS
+    temporal_bins: int = 256
+    max_depth_m: float | None = 10.0
+    max_above_camera_m: float = MAX_ABOVE_CAMERA_M
+    grow_block_cells: int = GROW_BLOCK_CELLS
+    cell_m: float = CELL_M
+    encode_batch: int = 8
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Posed RGB-D frames: rgb (T, 3, H, W) float in [0, 1]; depth_m (T, 1, H, W) metres
+    (0 = invalid); c2w (T, 4, 4) camera-to-world; intr for H x W."""
+
+    rgb: torch.Tensor
+    depth_m: torch.Tensor
+    c2w: torch.Tensor
+    intr: Intrinsics
+
+    def __len__(self) -> int:
+        return self.rgb.shape[0]
+
+    def slice(self, lo: int, hi: int) -> Frames:
+        return Frames(self.rgb[lo:hi], self.depth_m[lo:hi], self.c2w[lo:hi], self.intr)
+
+
+def egocentric_lookup(
+    topdown: torch.Tensor,
+    depth_m: torch.Tensor,
+    intr: Intrinsics,
+    c2w: torch.Tensor | np.ndarray,
+    geom: MapGeometry,
+    max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A top-down map's value at each pixel's cell.
+
+    topdown: (rows, cols); depth_m: (H, W) metres; c2w: (4, 4). Returns (values (H, W),
+    valid (H, W) bool): valid where the depth is valid, the point not more than
+    ``max_above_camera_m`` above the camera (those were never projected) and inside the map;
+    values are 0 elsewhere.
+    """
+    h, w = depth_m.shape
+    d = depth_m.reshape(1, 1, h, w)  # (1, 1, H, W)
+    pts = frame_points(d, intr, torch.as_tensor(c2w, dtype=torch.float64))[0]  # (H*W, 3)
+    cam_z = float(np.asarray(c2w, dtype=np.float64)[2, 3])
+    col = torch.floor((pts[:, 0] - geom.origin_x) / geom.cell_m)
+    row = torch.floor((pts[:, 1] - geom.origin_y) / geom.cell_m)
+    ok = torch.isfinite(d.reshape(-1)) & (d.reshape(-1) > 0)
+    ok &= pts[:, 2] <= cam_z + max_above_camera_m
+    ok &= (row >= 0) & (row < geom.rows) & (col >= 0) & (col < geom.cols)
+    flat = row.clamp(0, max(geom.rows - 1, 0)).long() * geom.cols
+    flat += col.clamp(0, max(geom.cols - 1, 0)).long()
+    vals = topdown.reshape(-1)[flat.clamp(max=max(topdown.numel() - 1, 0))]  # (H*W,)
+    vals = torch.where(ok.to(vals.device), vals, torch.zeros_like(vals))
+    return vals.reshape(h, w), ok.reshape(h, w)  # (H, W) each
+
+
+class Pipeline:
+    """Encoder + memory model + LingUNet + question encoder, in eval mode (see module doc)."""
+
+    def __init__(
+        self,
+        encoder: RGBDEncoder,
+        memory_model: SceneMemoryModel,
+        lingunet: LingUNet,
+        question_encoder: QuestionEncoder,
+        cfg: PipelineConfig | None = None,
+    ) -> None:
+        self.cfg = cfg = cfg or PipelineConfig()
+        mem = memory_model.config
+        if encoder.config.feat_dim != mem.feat_dim:
+            raise ValueError(f"encoder gives {encoder.config.feat_dim}-d features, memory takes "
+                             f"{mem.feat_dim}")  # fmt: skip
+        want = mem.mem_dim + (cfg.n_segments if cfg.use_temporal else 0)
+        if lingunet.config.in_channels != want:
+            raise ValueError(f"lingunet takes {lingunet.config.in_channels} channels, memory "
+                             f"gives {want}")  # fmt: skip
+        if lingunet.config.q_dim != question_encoder.config.hidden_dim:
+            raise ValueError("lingunet q_dim != question encoder hidden_dim")
+        self.encoder = encoder.eval()
+        self.memory_model = memory_model.eval()
+        self.lingunet = lingunet.eval()
+        self.question_encoder = question_encoder.eval()
+
+    # -- building -------------------------------------------------------------------------
+    @classmethod
+    def random_init(
+        cls,
+        encoder_cfg: EncoderConfig | None = None,
+        memory_cfg: MemoryConfig | None = None,
+        lingunet_width: int = 32,
+        cfg: PipelineConfig | None = None,
+        seed: int = 0,
+    ) -> Pipeline:
+        """Untrained modules with consistent sizes (tests, benchmarks)."""
+        cfg = cfg or PipelineConfig()
+        torch.manual_seed(seed)
+        enc = RGBDEncoder(encoder_cfg or EncoderConfig())
+        mcfg = memory_cfg or MemoryConfig(feat_dim=enc.config.feat_dim)
+        in_ch = mcfg.mem_dim + (cfg.n_segments if cfg.use_temporal else 0)
+        lcfg = LingUNetConfig(in_channels=in_ch, width=lingunet_width, head_dim=lingunet_width)
+        return cls(enc, SceneMemoryModel(mcfg), LingUNet(lcfg), QuestionEncoder(), cfg)
+
+    @classmethod
+    def from_dir(cls, weights_dir: str | Path) -> Pipeline:
+        """Load ``pipeline.json`` and the four checkpoints written by `save_dir`."""
+        d = Path(weights_dir)
+        cfg = config_from_dict(PipelineConfig, json.loads((d / PIPELINE_FILE).read_text()))
+        return cls(
+            RGBDEncoder.from_checkpoint(d / CHECKPOINT_FILES["encoder"]),
+            SceneMemoryModel.from_checkpoint(d / CHECKPOINT_FILES["memory_model"]),
+            LingUNet.from_checkpoint(d / CHECKPOINT_FILES["lingunet"]),
+            QuestionEncoder.from_checkpoint(d / CHECKPOINT_FILES["question_encoder"]),
+            cfg,
+        )
+
+    def save_dir(self, weights_dir: str | Path) -> None:
+        d = Path(weights_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        for attr, name in CHECKPOINT_FILES.items():
+            getattr(self, attr).save_checkpoint(d / name)
+        (d / PIPELINE_FILE).write_text(json.dumps(dataclasses.asdict(self.cfg), indent=1))
+
+    # -- stages ---------------------------------------------------------------------------
+    def new_state(self, device: str | torch.device = "cpu") -> SceneMemory:
+        """An empty tour memory (0 x 0 cells on the lattice of world (0, 0))."""
+        geom = MapGeometry(0.0, 0.0, self.cfg.cell_m, 0, 0)
+        return SceneMemory.create(
+            self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins, device
+        )
+
+    def encode(self, rgb: torch.Tensor, depth_m: torch.Tensor) -> torch.Tensor:
+        """rgb (B, 3, H, W) in [0, 1], depth_m (B, 1, H, W) -> feats (B, feat_dim, h, w)."""
+        return self.encoder(rgb, depth_m)[1]
+
+    def project(
+        self, feats: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor,
+        geom: MapGeometry,
+    ) -> Projection:  # fmt: skip
+        """`models.projection.project` with this pipeline's depth limits."""
+        return project(feats, depth_m, intr, c2w, geom, self.cfg.max_depth_m,
+                       self.cfg.max_above_camera_m)  # fmt: skip
+
+    def _grow_for(self, state: SceneMemory, feats: torch.Tensor, frames: Frames) -> None:
+        h, w = feats.shape[-2:]
+        depth = downsample_depth(frames.depth_m, h, w)  # (B, 1, h, w) as project samples it
+        ext = valid_extent(depth, frames.intr.scaled(w, h), frames.c2w, self.cfg.max_depth_m,
+                           self.cfg.max_above_camera_m)  # fmt: skip
+        if ext is not None:
+            m = state.geom.cell_m  # one cell of margin against rounding at the edges
+            state.grow_to_include(ext[0] - m, ext[1] - m, ext[2] + m, ext[3] + m,
+                                  self.cfg.grow_block_cells)  # fmt: skip
+
+    @torch.no_grad()
+    def update_memory(self, state: SceneMemory, frames: Frames) -> SceneMemory:
+        """Add frames to a tour's memory (in place; returned for chaining)."""
+        for lo in range(0, len(frames), self.cfg.encode_batch):
+            part = frames.slice(lo, lo + self.cfg.encode_batch)
+            feats = self.encode(part.rgb, part.depth_m)  # (b, feat_dim, h, w)
+            self._grow_for(state, feats, part)
+            proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom)
+            state.record(proj, self.memory_model.update(state.features, proj))
+        return state
+
+    def memory_input(self, state: SceneMemory) -> torch.Tensor:
+        """(1, mem_dim [+ n_segments], rows, cols): the LingUNet's input."""
+        if state.geom.rows == 0 or state.geom.cols == 0:
+            raise ValueError("the memory is empty: no frame has been added")
+        x = state.feature_map()
+        if self.cfg.use_temporal:
+            x = torch.cat([x, state.temporal_map(self.cfg.n_segments)], dim=1)
+        return x
+
+    @torch.no_grad()
+    def answer_many(self, state: SceneMemory, questions: list[str]) -> torch.Tensor:
+        """(Q, rows, cols) answer probabilities, one memory encoding for all the questions."""
+        q = self.question_encoder.encode_texts(questions)  # (Q, q_dim)
+        probs = torch.sigmoid(self.lingunet.answer_batch(self.memory_input(state), q))
+        return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)
+
+    def answer(
+        self,
+        state: SceneMemory,
+        question_text: str,
+        output: OutputSpace | str = OutputSpace.TOPDOWN,
+        frame: tuple[torch.Tensor, Intrinsics, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """Answer probabilities: (rows, cols) top-down, or for ``output="egocentric"`` (H, W) at
+        the pixels of ``frame = (depth_m (H, W), intr, c2w (4, 4))``."""
+        probs = self.answer_many(state, [question_text])[0]  # (rows, cols)
+        if OutputSpace(output) is OutputSpace.TOPDOWN:
+            return probs
+        if frame is None:
+            raise ValueError("an egocentric answer needs frame=(depth_m, intr, c2w)")
+        depth_m, intr, c2w = frame
+        return egocentric_lookup(probs, depth_m, intr, c2w, state.geom,
+                                 self.cfg.max_above_camera_m)[0]  # fmt: skip
+
+    @staticmethod
+    def egocentric_mask(
+        topdown_mask: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics,
+        c2w: torch.Tensor | np.ndarray, geom: MapGeometry,
+    ) -> torch.Tensor:  # fmt: skip
+        """(H, W) bool: pixels whose cell is in ``topdown_mask (rows, cols)``; invalid depth,
+        points above the ceiling cut-off and pixels outside the map are False."""
+        vals, ok = egocentric_lookup(topdown_mask.to(torch.bool), depth_m, intr, c2w, geom)
+        return vals & ok

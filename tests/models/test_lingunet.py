@@ -1,0 +1,66 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from models.lingunet import LingUNet, LingUNetConfig
+from models.losses import masked_cross_entropy, prior_bias, sigmoid_focal_loss
+from tests.models._model_helpers import assert_all_grads
+
+CFG = LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, prior=0.02)
+
+
+@pytest.mark.parametrize("size", [(25, 25), (40, 31)])
+def test_lingunet_output_matches_input_size(size: tuple[int, int]) -> None:
+    """test that logits come at the input's full (odd or even) resolution, finite."""
+    out = LingUNet(CFG)(torch.randn(2, 12, *size), torch.randn(2, 16))
+    assert out.shape == (2, *size) and torch.isfinite(out).all()
+
+
+def test_answer_batch_shares_the_encoder_and_equals_per_question_passes() -> None:
+    """test that batched questions over one memory equal one forward pass per question."""
+    net = LingUNet(CFG)
+    mem, q = torch.randn(1, 12, 30, 30), torch.randn(3, 16)
+    batch = net.answer_batch(mem, q)
+    single = torch.cat([net(mem, q[i : i + 1]) for i in range(3)])
+    assert batch.shape == (3, 30, 30) and torch.allclose(batch, single, atol=1e-5)
+    assert not torch.allclose(batch[0], batch[1])  # the question matters
+
+
+def test_lingunet_gradients_and_prior_bias() -> None:
+    """test that the focal loss reaches every parameter and the last bias is log(p/(1-p))."""
+    net = LingUNet(CFG)
+    assert math.isclose(float(net.head[-1].bias.detach()), math.log(0.02 / 0.98), rel_tol=1e-6)
+    logits = net(torch.randn(2, 12, 20, 20), torch.randn(2, 16))
+    target = (torch.rand(2, 20, 20) < 0.1).float()
+    (sigmoid_focal_loss(logits, target) + logits.sum() * 1e-3).backward()
+    assert_all_grads(net)
+
+
+def test_focal_loss_down_weights_easy_cells() -> None:
+    """test that focal loss with gamma 2 is below BCE and near zero for confident right answers."""
+    logits = torch.tensor([[[4.0, -4.0, 0.5]]])
+    target = torch.tensor([[[1.0, 0.0, 1.0]]])
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="sum")
+    focal = sigmoid_focal_loss(logits, target, normalize_by_positives=False) * 3
+    assert focal < bce
+    easy = sigmoid_focal_loss(torch.tensor([[[9.0, -9.0]]]), torch.tensor([[[1.0, 0.0]]]))
+    assert easy < 1e-6
+    masked = sigmoid_focal_loss(logits, target, mask=torch.tensor([[[False, False, True]]]))
+    assert torch.isclose(masked, sigmoid_focal_loss(logits[..., 2:], target[..., 2:]))
+    with pytest.raises(ValueError):
+        prior_bias(1.0)
+
+
+def test_masked_cross_entropy_ignores_unobserved_cells() -> None:
+    """test that cells outside the mask do not change the segmentation loss."""
+    logits = torch.randn(1, 13, 4, 4)
+    target = torch.randint(0, 13, (1, 4, 4))
+    mask = torch.zeros(1, 4, 4, dtype=torch.bool)
+    mask[0, :2] = True
+    other = logits.clone()
+    other[:, :, 2:] = 100.0
+    assert torch.equal(masked_cross_entropy(logits, target, mask),
+                       masked_cross_entropy(other, target, mask))  # fmt: skip

@@ -1,0 +1,109 @@
+from __future__ import annotations
+
+import torch
+
+from models.losses import masked_cross_entropy
+from models.memory import SceneMemory, SceneMemoryModel
+from models.projection import project
+from storage.conventions import MapGeometry
+from tests.models._model_helpers import TINY_MEMORY, assert_all_grads, random_frames, tiny_pipeline
+
+GEOM = MapGeometry(-4.0, -4.0, 0.02, 400, 400)
+
+
+def test_gru_updates_only_observed_cells_and_is_initialised_small() -> None:
+    """test that an update changes exactly the projected cells and GRU weights lie in +-0.01."""
+    model = SceneMemoryModel(TINY_MEMORY)
+    assert all(p.abs().max() <= 0.01 for p in model.gru.parameters())
+    fr = random_frames(2, seed=3)
+    proj = project(torch.randn(2, 8, 12, 16), fr.depth_m, fr.intr, fr.c2w, GEOM)
+    before = torch.randn(GEOM.rows * GEOM.cols, 8)
+    with torch.no_grad():
+        after = model.update(before.clone(), proj)
+    changed = (after != before).any(1)
+    touched = torch.zeros_like(changed)
+    touched[proj.cell] = True
+    assert torch.equal(changed, touched)
+
+
+def test_memory_update_and_decoder_gradients_reach_every_parameter() -> None:
+    """test that the masked top-down CE backpropagates to the GRU and every decoder weight."""
+    model = SceneMemoryModel(TINY_MEMORY).train()
+    geom = MapGeometry(-1.0, -1.0, 0.05, 40, 40)
+    fr = random_frames(3, seed=4)
+    feats = torch.randn(3, 8, 12, 16, requires_grad=True)
+    proj = project(feats, fr.depth_m, fr.intr, fr.c2w, geom)
+    mem = model.update(torch.zeros(40 * 40, 8), proj)
+    observed = torch.zeros(40 * 40, dtype=torch.bool)
+    observed[proj.cell] = True
+    logits = model.decode(mem.reshape(1, 40, 40, 8).permute(0, 3, 1, 2))  # (1, 13, 40, 40)
+    assert logits.shape == (1, 13, 40, 40) and torch.isfinite(logits).all()
+    target = torch.randint(0, 13, (1, 40, 40))
+    loss = masked_cross_entropy(logits, target, observed.reshape(1, 40, 40))
+    (loss + logits.sum() * 0).backward()
+    assert_all_grads(model)
+    assert feats.grad is not None and feats.grad.abs().sum() > 0
+
+
+def test_whole_tour_in_one_call_equals_frame_by_frame() -> None:
+    """test that six frames in one update_memory call give the memory of six one-frame calls."""
+    pipe = tiny_pipeline()
+    fr = random_frames(6, seed=5)
+    one = pipe.update_memory(pipe.new_state(), fr)
+    steps = pipe.new_state()
+    for i in range(6):
+        pipe.update_memory(steps, fr.slice(i, i + 1))
+    assert one.geom == steps.geom and one.geom.rows > 0
+    assert torch.equal(one.observed, steps.observed)
+    assert torch.allclose(one.features, steps.features, atol=1e-5)
+    assert torch.equal(one.temporal.bits, steps.temporal.bits)
+    assert one.n_frames == steps.n_frames == 6
+
+
+def test_saved_memory_reloads_bit_identically_with_identical_answers(tmp_path) -> None:
+    """test that a saved and reloaded memory is bit-identical and answers identically."""
+    pipe = tiny_pipeline()
+    state = pipe.update_memory(pipe.new_state(), random_frames(4, seed=6))
+    state.save(tmp_path / "m.safetensors")
+    back = SceneMemory.load(tmp_path / "m.safetensors")
+    assert back.geom == state.geom and back.n_frames == state.n_frames
+    assert back.temporal.shift == state.temporal.shift
+    for a, b in [(state.features, back.features), (state.observed, back.observed),
+                 (state.temporal.bits, back.temporal.bits)]:  # fmt: skip
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    q = "where did you last see the couch?"
+    assert torch.equal(pipe.answer(state, q), pipe.answer(back, q))
+
+
+def test_map_growth_keeps_contents_at_the_same_world_positions() -> None:
+    """test that growing pads by whole blocks on the old lattice and moves nothing in the world."""
+    geom = MapGeometry(1.0, -2.0, 0.02, 50, 100)
+    mem = SceneMemory.create(3, geom)
+    mem.features = torch.randn(50 * 100, 3)
+    mem.observed[::7] = True
+    mem.temporal.bits[::5, 0] = 9
+    old = (mem.features.clone(), mem.observed.clone(), mem.temporal.bits.clone())
+    assert not mem.grow_to_include(1.1, -1.9, 2.9, -1.1)  # already covered
+    assert mem.grow_to_include(0.55, -2.3, 3.5, -0.9)
+    g = mem.geom
+    assert (g.origin_x, g.origin_y) == (0.0, -3.0)  # one block left, one block down
+    assert (g.cols - 100) % 50 == 0 and (g.rows - 50) % 50 == 0
+    assert g.origin_x + g.cols * g.cell_m >= 3.5 and g.origin_y + g.rows * g.cell_m >= -0.9
+    r0, c0 = 50, 50  # old cell (0, 0) in the new grid
+    for new, before, tail in zip((mem.features, mem.observed, mem.temporal.bits), old,
+                                 [(3,), (), (32,)], strict=True):  # fmt: skip
+        grid = new.reshape(g.rows, g.cols, *tail)
+        assert torch.equal(grid[r0 : r0 + 50, c0 : c0 + 100].reshape(before.shape), before)
+        assert int((grid != 0).sum()) == int((before != 0).sum())  # new cells empty
+    x, y = g.cell_centre(r0 + 10, c0 + 20)
+    assert (
+        abs(x - geom.cell_centre(10, 20)[0]) < 1e-9 and abs(y - geom.cell_centre(10, 20)[1]) < 1e-9
+    )
+
+
+def test_empty_memory_grows_on_the_block_lattice() -> None:
+    """test that the first growth of an empty memory lands on multiples of the block size."""
+    mem = SceneMemory.create(4)
+    assert mem.grow_to_include(-0.3, 0.7, 0.4, 1.9)
+    assert mem.geom == MapGeometry(-1.0, 0.0, 0.02, 100, 100)
+    assert mem.features.shape == (100 * 100, 4)

@@ -1,0 +1,68 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.pipeline import OutputSpace, Pipeline
+from storage.conventions import Intrinsics, MapGeometry
+from tests.models._model_helpers import camera_pose, random_frames, tiny_pipeline
+
+
+def test_answer_gives_probabilities_on_the_grown_map() -> None:
+    """test that answers are (rows, cols) probabilities, zero on never-observed cells."""
+    pipe = tiny_pipeline()
+    state = pipe.update_memory(pipe.new_state(), random_frames(3, seed=2))
+    probs = pipe.answer(state, "where did you first see the bed?")
+    assert probs.shape == (state.geom.rows, state.geom.cols)
+    assert torch.isfinite(probs).all() and probs.min() >= 0 and probs.max() <= 1
+    assert probs[~state.observed_map()].eq(0).all() and probs[state.observed_map()].gt(0).all()
+    many = pipe.answer_many(state, ["where is my couch?", "where did you see the bed?"])
+    assert many.shape == (2, *probs.shape)
+
+
+def test_pipeline_without_temporal_and_empty_memory() -> None:
+    """test that "Ours" (no temporal channels) answers and an empty memory is refused."""
+    pipe = tiny_pipeline(use_temporal=False)
+    with pytest.raises(ValueError, match="empty"):
+        pipe.answer(pipe.new_state(), "where is my couch?")
+    state = pipe.update_memory(pipe.new_state(), random_frames(2, seed=1))
+    assert pipe.answer(state, "where is my couch?").shape == state.observed_map().shape
+
+
+def test_from_dir_reloads_the_same_pipeline(tmp_path) -> None:
+    """test that save_dir + from_dir give a pipeline with identical answers."""
+    pipe = tiny_pipeline()
+    pipe.save_dir(tmp_path)
+    back = Pipeline.from_dir(tmp_path)
+    fr = random_frames(2, seed=3)
+    a = pipe.update_memory(pipe.new_state(), fr)
+    b = back.update_memory(back.new_state(), fr)
+    assert torch.equal(a.features, b.features)
+    q = "where did you last see the table?"
+    assert torch.equal(pipe.answer(a, q), back.answer(b, q))
+
+
+def test_egocentric_mask_looks_up_each_pixels_cell() -> None:
+    """test that a pixel is answer exactly when its back-projected cell is, invalid depth not."""
+    geom = MapGeometry(-2.0, -2.0, 0.02, 200, 200)
+    intr = Intrinsics.from_hfov(16, 12, 90.0)
+    c2w = camera_pose((0.0, 0.0, 1.5), pitch=math.pi / 2)
+    depth = torch.full((12, 16), 1.5)
+    depth[0, 0] = 0.0
+    topdown = torch.zeros(200, 200, dtype=torch.bool)
+    topdown[100:] = True  # y >= 0
+    mask = Pipeline.egocentric_mask(topdown, depth, intr, c2w, geom)
+    # Camera x runs along world -y, so columns u < cx see y > 0.
+    expect = torch.zeros(12, 16, dtype=torch.bool)
+    expect[:, :8] = True
+    expect[0, 0] = False
+    assert torch.equal(mask, expect)
+    probs = tiny_pipeline()
+    state = probs.update_memory(probs.new_state(), random_frames(1, seed=0))
+    ego = probs.answer(state, "where is my couch?", OutputSpace.EGOCENTRIC,
+                       frame=(depth, intr, torch.tensor(c2w)))  # fmt: skip
+    assert ego.shape == (12, 16) and ego[0, 0] == 0
+    assert np.isfinite(ego.numpy()).all()

@@ -1,0 +1,105 @@
+"""A rendered world and its tour file: geometry against geometry, the MCAP, determinism."""
+
+import json
+
+import numpy as np
+from mcap.reader import make_reader
+
+from sim.render import Renderer
+from storage.conventions import backproject
+
+from .conftest import SMALL
+
+
+def test_backprojected_instance_pixels_land_on_their_cells(small_world):
+    """test that each instance's pixels, lifted with depth and pose, fall on its top-down cells."""
+    w = small_world
+    intr = SMALL.intrinsics
+    with Renderer(intr) as r:
+        r.set_scene(w.objects, w.lighting)
+        inst_map, _ = r.render_topdown(w.geom, w.house.config.wall_height_m - 0.05)
+        hits = total = 0
+        for i in np.linspace(0, len(w.c2w) - 1, 12).astype(int):
+            f = r.render(w.c2w[i])
+            pts = backproject(f.depth_m, intr, w.c2w[i])  # (H, W, 3)
+            sel = (f.instance > 0) & (f.depth_m > 0)
+            ids = f.instance[sel].astype(np.int64)
+            row, col = w.geom.cells_of(pts[sel][:, 0], pts[sel][:, 1])
+            ok = np.zeros(len(ids), bool)
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    rr = np.clip(row + dr, 0, w.geom.rows - 1)
+                    cc = np.clip(col + dc, 0, w.geom.cols - 1)
+                    ok |= inst_map[rr, cc] == ids
+            hits += int(ok.sum())
+            total += len(ids)
+    assert total > 1000
+    # pixels under another piece's top (a chair under a table, a sofa under a cushion) are the
+    # only ones allowed to miss
+    assert hits / total > 0.9, hits / total
+
+
+def test_tour_file_reads_with_the_plain_mcap_library(small_tour):
+    """test that the plain mcap reader sees the topics, schemas, metadata and attachments."""
+    path, summary = small_tour
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        s = reader.get_summary()
+        topics = {c.topic: s.schemas[c.schema_id].name for c in s.channels.values()}
+        counts = {s.channels[k].topic: v for k, v in s.statistics.channel_message_counts.items()}
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+    assert topics["/camera/color"] == "foxglove.CompressedImage"
+    assert topics["/camera/depth"] == "foxglove.RawImage"
+    assert topics["/camera/calibration"] == "foxglove.CameraCalibration"
+    assert topics["/camera/pose"] == "foxglove.FrameTransform"
+    assert topics["/gt/instances"] == "foxglove.RawImage"
+    assert counts["/camera/color"] == counts["/camera/depth"] == 120 == summary["frames"]
+    m = meta["emqa.map"]
+    assert float(m["cell_m"]) == 0.02 and int(m["rows"]) > 0 and int(m["cols"]) > 0
+    assert {"gt/semantic_map.png", "gt/instance_map.png", "gt/questions.json"} <= set(attachments)
+    questions = json.loads(attachments["gt/questions.json"])
+    assert questions, "a 120-frame tour of a furnished house asks something"
+    for q in questions:
+        for runs in q["seen"].values():
+            assert all(0 <= a <= b < 120 for a, b in runs)  # only the frames written
+
+
+def test_summary_reports_the_house_and_its_questions(small_tour):
+    """test that the summary line carries frames, rooms, area, instances, questions, fps."""
+    _, s = small_tour
+    assert s["frames"] == 120 and 3 <= s["rooms"] <= 4
+    assert 30 <= s["area_m2"] <= 62
+    assert sum(s["instances"].values()) >= 5
+    assert set(s["questions"]) <= {"spatial", "first", "last"} and s["questions"]
+    assert s["render_fps"] > 0
+
+
+def test_ground_truth_round_trips_through_the_reader(small_tour):
+    """test that the tour's own reader gives back frames and ground truth that agree."""
+    from storage.tourfile import read_frames, read_ground_truth
+
+    path, _ = small_tour
+    gt = read_ground_truth(path)
+    frames = list(read_frames(path))
+    assert len(frames) == 120
+    assert gt.instance_map.shape == (gt.geom.rows, gt.geom.cols)
+    ids = set(np.unique(gt.instance_map).tolist()) - {0}
+    assert ids <= {int(k) for k in gt.instances}
+    sem_ids = np.unique(gt.semantic_map[gt.instance_map > 0])
+    assert sem_ids.min() >= 1 and sem_ids.max() <= 12
+    seen_ids = {int(i) for f in frames for i in np.unique(f.instances)} - {0}
+    assert seen_ids <= {int(k) for k in gt.instances}
+
+
+def test_rendering_is_deterministic(small_world):
+    """test that the same world renders bit-identical frames in two renderers."""
+    w = small_world
+    outs = []
+    for _ in range(2):
+        with Renderer(SMALL.intrinsics) as r:
+            r.set_scene(w.objects, w.lighting)
+            f = r.render(w.c2w[len(w.c2w) // 2])
+            outs.append((f.rgb.copy(), f.depth_m.copy(), f.instance.copy()))
+    for a, b in zip(outs[0], outs[1], strict=True):
+        assert np.array_equal(a, b)
