@@ -186,6 +186,25 @@ class EgoBuffer(nn.Module, Checkpointable):
         x = x[..., off : off + cfg.map_size, off : off + cfg.map_size]  # centre crop to S x S
         return self.out(x)[:, 0]  # (B, S, S)
 
+    def answer_batch(self, feats: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """One chunk, Q questions, without Q copies of the chunk: feats (T, C, h, w),
+        q (Q, q_dim) -> logits (Q, S, S); equals ``forward`` on the chunk repeated Q times."""
+        cfg, n = self.config, q.shape[0]
+        if self.mode is EgoBufferMode.ATTN:
+            per_step = self.frame_net(feats)  # (T, D), question-independent
+            query = self.query(F.normalize(q, dim=-1)).unsqueeze(1)  # (Q, 1, D)
+            keys = self.key(per_step).expand(n, -1, -1)  # (Q, T, D)
+            vec = F.scaled_dot_product_attention(query, keys, per_step.expand(n, -1, -1))[:, 0]
+        else:
+            vec = self.tour_vector(feats[None], q[:1]).expand(n, -1)  # (Q, D): q is not used
+        x = self.fc(torch.cat([vec, q], dim=-1)).view(n, cfg.dec_width, self.seed, self.seed)
+        if self.deconvs[0].weight.is_contiguous(memory_format=torch.channels_last):
+            x = x.contiguous(memory_format=torch.channels_last)  # match a channels-last decoder
+        x = self.deconvs(x)  # (Q, dec_width, 32 s, 32 s)
+        off = (x.shape[-1] - cfg.map_size) // 2
+        x = x[..., off : off + cfg.map_size, off : off + cfg.map_size]  # centre crop to S x S
+        return self.out(x)[:, 0]  # (Q, S, S)
+
 
 def stitch_chunks(
     chunk_probs: torch.Tensor, centres_xy: np.ndarray | torch.Tensor, geom: MapGeometry

@@ -2,23 +2,41 @@
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
 from fastapi import FastAPI
 
+from service.context import ServiceContext
+from service.errors import install_error_handlers
+from service.routes import router
 from service.settings import Settings
 
-__all__ = ["create_app"]
+__all__ = ["VERSION", "create_app"]
 
 VERSION = "0.1.0"
 
 
 def create_app(settings: Settings) -> FastAPI:
-    """The service for ``settings``; nothing is built at import time."""
-    app = FastAPI(title="emqa", version=VERSION,
-                  description="Episodic Memory Question Answering over posed RGB-D tours.")
+    """The service for ``settings``: opens the store and loads the models (nothing is built at
+    import time). Lifespan start catches up unfinished ingests; shutdown waits for them."""
+    ctx = ServiceContext(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        ctx.start()
+        try:
+            yield
+        finally:
+            ctx.close()
+
+    app = FastAPI(
+        title="emqa", version=VERSION, lifespan=lifespan,
+        description="Episodic Memory Question Answering over posed RGB-D tours: stream a tour "
+        "in as MCAP, ask where you saw things.",
+    )  # fmt: skip
     app.state.settings = settings
-
-    @app.get("/health", summary="liveness")
-    def health() -> dict:
-        return {"status": "ok", "version": VERSION}
-
+    app.state.ctx = ctx
+    install_error_handlers(app)
+    app.include_router(router)
     return app

@@ -50,6 +50,33 @@ def _cmd_sim_tour(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim_dataset(args: argparse.Namespace) -> int:
+    from sim.world import WorldConfig, write_tour
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = WorldConfig(width=args.width, height=args.height)
+    for k in range(args.houses):
+        seed = args.seed_base + k
+        path = out / f"{args.split}-{seed:05d}.mcap"
+        if path.exists() and not args.overwrite:
+            sys.stderr.write(f"{path} exists, kept\n")
+            continue
+        tmp = path.with_suffix(".mcap.tmp")
+        summary = write_tour(
+            seed,
+            tmp,
+            args.split,
+            cfg,
+            args.max_frames,
+            _Progress(f"{args.split} {seed} ({k + 1}/{args.houses})"),
+        )
+        tmp.rename(path)
+        summary["path"] = str(path)
+        print(json.dumps(summary), flush=True)
+    return 0
+
+
 def _cmd_sim_pictures(args: argparse.Namespace) -> int:
     from sim.pictures import make_pictures
 
@@ -61,11 +88,63 @@ def _cmd_sim_pictures(args: argparse.Namespace) -> int:
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
     from sim.bench import bench_render
 
-    result = bench_render(seeds=args.seeds, frames=args.frames, width=args.width,
-                          height=args.height)
+    result = bench_render(
+        seeds=args.seeds, frames=args.frames, width=args.width, height=args.height
+    )
     print(json.dumps(result))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from models.train import STAGES, train
+
+    stages = list(STAGES) if args.stage == "all" else [args.stage]
+    minutes = {
+        "encoder": args.encoder_minutes,
+        "memory": args.memory_minutes,
+        "qa": args.qa_minutes,
+        "egobuffer": args.egobuffer_minutes,
+    }
+
+    def say(msg: str) -> None:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+    record = train(args.data, args.out, stages, minutes, say, restart=args.restart)
+    print(json.dumps(record))
+    return 0
+
+
+class _Progresses:
+    """`_Progress` bars by label, for library calls reporting ``(label, done, total)``."""
+
+    def __init__(self) -> None:
+        self.bars: dict[str, _Progress] = {}
+
+    def __call__(self, label: str, done: int, total: int) -> None:
+        self.bars.setdefault(label, _Progress(label))(done, total)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from models.evaluate import evaluate, format_table, tour_files
+
+    weights = Path(args.weights) if args.weights else Path(__file__).parents[1] / "weights"
+    progress = _Progresses()
+    with tempfile.TemporaryDirectory(prefix="emqa-eval-") as tmp:
+        cache = Path(args.cache) if args.cache else Path(tmp)
+        tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
+                           progress=progress)  # fmt: skip
+        result = evaluate(tours, None if args.random_init else weights,
+                          random_init=args.random_init, methods=args.methods,
+                          progress=progress)  # fmt: skip
+    result["args"] = {k: v for k, v in vars(args).items() if k != "func"}
+    print(format_table(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
     return 0
 
 
@@ -73,9 +152,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.app import create_app
-    from service.settings import Settings
+    from service.settings import DEFAULT_WEIGHTS_DIR, ModelPreset, Settings
 
-    settings = Settings(data_dir=Path(args.data_dir))
+    settings = Settings(
+        data_dir=Path(args.data_dir),
+        weights_dir=Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR,
+        random_init_preset=ModelPreset(args.random_init_preset),
+        answer_threshold=args.answer_threshold,
+        max_part_bytes=args.max_part_mb << 20,
+    )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
     return 0
@@ -90,9 +175,27 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--data-dir", default="data", help="where tours and memories are kept")
+    serve.add_argument(
+        "--weights-dir", default=None, help="trained weights (default: the repository's weights/)"
+    )
+    serve.add_argument(
+        "--random-init-preset",
+        choices=("default", "tiny"),
+        default="default",
+        help="model sizes when there are no weights (tiny: tests)",
+    )
+    serve.add_argument(
+        "--answer-threshold",
+        type=float,
+        default=0.5,
+        help="answer probability at which a cell is in the mask",
+    )
+    serve.add_argument("--max-part-mb", type=int, default=2048, help="largest MCAP part accepted")
     serve.set_defaults(func=_cmd_serve)
 
-    sim = sub.add_parser("sim", help="the synthetic world").add_subparsers(dest="sim", required=True)
+    sim = sub.add_parser("sim", help="the synthetic world").add_subparsers(
+        dest="sim", required=True
+    )
     tour = sim.add_parser("tour", help="write one house's tour with ground truth as MCAP")
     tour.add_argument("--seed", type=int, required=True)
     tour.add_argument("--out", required=True, help="output .mcap path")
@@ -101,11 +204,49 @@ def _parser() -> argparse.ArgumentParser:
     tour.add_argument("--height", type=int, default=240)
     tour.add_argument("--max-frames", type=int, default=None)
     tour.set_defaults(func=_cmd_sim_tour)
+    ds = sim.add_parser("dataset", help="write many houses' tours (seeds seed-base, +1, ...)")
+    ds.add_argument("--split", choices=("train", "val", "test"), default="train")
+    ds.add_argument("--houses", type=int, required=True)
+    ds.add_argument("--seed-base", type=int, default=0)
+    ds.add_argument("--out", required=True, help="output folder")
+    ds.add_argument("--width", type=int, default=320)
+    ds.add_argument("--height", type=int, default=240)
+    ds.add_argument("--max-frames", type=int, default=None)
+    ds.add_argument("--overwrite", action="store_true")
+    ds.set_defaults(func=_cmd_sim_dataset)
     pics = sim.add_parser("pictures", help="frames and a ground-truth map with the tour, as PNG")
     pics.add_argument("--seed", type=int, default=1)
     pics.add_argument("--split", choices=("train", "val", "test"), default="train")
     pics.add_argument("--out-dir", default="docs/img")
     pics.set_defaults(func=_cmd_sim_pictures)
+
+    tr = sub.add_parser("train", help="train the models from generated tours, stage by stage")
+    tr.add_argument("--data", required=True, help="folder with train/ and val/ tours (.mcap)")
+    tr.add_argument("--out", default="weights", help="weights folder (default: weights)")
+    tr.add_argument(
+        "--stage", choices=("all", "encoder", "memory", "qa", "egobuffer"), default="all"
+    )
+    tr.add_argument("--encoder-minutes", type=float, default=25.0)
+    tr.add_argument("--memory-minutes", type=float, default=15.0)
+    tr.add_argument("--qa-minutes", type=float, default=25.0)
+    tr.add_argument("--egobuffer-minutes", type=float, default=10.0)
+    tr.add_argument("--restart", action="store_true", help="retrain stages already trained")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("eval", help="Table 1: every method on generated held-out houses")
+    ev.add_argument("--split", choices=("train", "val", "test"), default="test")
+    ev.add_argument("--houses", type=int, required=True)
+    ev.add_argument("--seed-base", type=int, default=1000)
+    ev.add_argument("--max-frames", type=int, default=None, help="cut each tour here")
+    ev.add_argument("--weights", default=None, help="weights folder (default: the repo's weights/)")
+    ev.add_argument("--random-init", action="store_true", help="untrained modules (timing, tests)")
+    ev.add_argument("--methods", nargs="+", default=None, help="only these (default: all)",
+                    choices=("LangOnly", "EgoSemSeg", "SMNetDecoder", "EgoBuffer-Avg",
+                             "EgoBuffer-GRU", "EgoBuffer-Attn", "Ours",
+                             "Ours+temporal"))  # fmt: skip
+    ev.add_argument("--cache", default=None, help="keep / reuse the tours here (default: temp)")
+    ev.add_argument("--json", default=None, help="also write the result here")
+    ev.set_defaults(func=_cmd_eval)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     bsim = bench.add_parser("sim", help="rendering frames/s on furnished, textured houses")
@@ -120,8 +261,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     try:
         return int(args.func(args) or 0)
     except (ValueError, KeyError, FileNotFoundError) as exc:

@@ -2,14 +2,42 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["Settings"]
+__all__ = ["DEFAULT_WEIGHTS_DIR", "ModelPreset", "Settings"]
+
+DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+
+
+class ModelPreset(StrEnum):
+    """Sizes of the untrained models used when no weights are present (``tiny``: tests)."""
+
+    DEFAULT = "default"
+    TINY = "tiny"
 
 
 class Settings(BaseModel):
-    model_config = ConfigDict(frozen=True, strict=True)
+    """Everything the service is configured by; frozen and strict."""
+
+    model_config = ConfigDict(frozen=True, strict=True, extra="forbid")
 
     data_dir: Path = Path("data")
+    weights_dir: Path = DEFAULT_WEIGHTS_DIR
+    random_init_seed: int = 0
+    random_init_preset: ModelPreset = ModelPreset.DEFAULT
+    max_part_bytes: int = Field(default=2 << 30, gt=0)
+    max_json_bytes: int = Field(default=64 << 10, gt=0)
+    body_idle_timeout_s: float = Field(default=30.0, gt=0)
+    frame_tolerance_s: float = Field(default=0.02, gt=0)  # depth/pose to colour, see NOTES
+    memory_cache_bytes: int = Field(default=1 << 30, ge=0)
+    ingest_workers: int = Field(default=2, ge=1)
+    ingest_batch_frames: int = Field(default=16, ge=1)
+    ask_batch_window_ms: float = Field(default=2.0, ge=0)
+    answer_threshold: float = Field(default=0.5, gt=0, lt=1)
+    min_instance_cells: int = Field(default=4, ge=1)
+    max_instances: int = Field(default=32, ge=1)
+    max_egocentric_frames: int = Field(default=4, ge=1)
+    max_page_size: int = Field(default=100, ge=1)

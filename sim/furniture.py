@@ -48,7 +48,7 @@ POOLS: tuple[str, ...] = ("train", "val", "test")
 PROCEDURAL = "procedural"
 MAX_TEXTURE_PX = 512
 GLASS_OPACITY = 0.5  # materials less opaque than this are drawn opaque with a glass tint
-_GLASS_RGB = np.array([0.72, 0.80, 0.84])
+_GLASS_RGB = (0.72, 0.80, 0.84)
 
 # Classes whose pieces stand with their back to a wall (tables, chairs, plants, cushions do not).
 _AGAINST_WALL = frozenset(
@@ -469,7 +469,7 @@ def _read_texture(zf: zipfile.ZipFile, path: str) -> np.ndarray | None:
     try:
         data = zf.read(path)
     except KeyError:
-        log.warning("texture %s missing from %s", path, zf.filename)
+        log.debug("texture %s missing from %s", path, zf.filename)
         return None
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
@@ -548,7 +548,7 @@ def _load_parts(
             uv[has_t] = obj.vt[corners[has_t, 1]]
         color = np.clip(np.asarray(m.kd, dtype=np.float64), 0.0, 1.0)
         if m.opacity < GLASS_OPACITY:
-            color = m.opacity * color + (1.0 - m.opacity) * _GLASS_RGB
+            color = m.opacity * color + (1.0 - m.opacity) * np.asarray(_GLASS_RGB)
         tex = textures.get(m.map_kd) if m.map_kd else None
         arrays = [a.astype(np.float32) for a in (pos, nrm, uv)]
         for a in arrays:

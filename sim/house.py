@@ -180,7 +180,9 @@ def _split(rects: list[Rect], n: int, min_side: float, rng: np.random.Generator)
     return rects
 
 
-def _shared_edges(rooms: list[Room], min_len: float) -> list[tuple[int, int, str, float, float, float]]:
+def _shared_edges(
+    rooms: list[Room], min_len: float
+) -> list[tuple[int, int, str, float, float, float]]:
     """Pairs of rooms sharing a wall of at least ``min_len``: (a, b, axis, c, lo, hi)."""
     out = []
     for i, ra in enumerate(rooms):
@@ -381,23 +383,47 @@ def build_structure(
             _wall_face(b, wall, wtile, axis, c + inward * t2, inward, lo, hi, holes, hgt)
         objects.append(SceneObject(b.mesh(), np.eye(4), name=f"room-{room.index}"))
         cb = _Builder()
-        cb.quad(ceiling, corners[::-1] + [0, 0, hgt], -up, corners[::-1, :2])
-        objects.append(SceneObject(cb.mesh(), np.eye(4), top_down=False, name=f"ceiling-{room.index}"))
+        cb.quad(ceiling, corners[::-1] + np.array([0.0, 0.0, hgt]), -up, corners[::-1, :2])
+        objects.append(
+            SceneObject(cb.mesh(), np.eye(4), top_down=False, name=f"ceiling-{room.index}")
+        )
     # door jambs, soffits and the floor strip through each opening
     b = _Builder()
     for d in house.doors:
         wall, wtile = wall_mats[d.a]
         floor_mat = next(iter(objects[2 * d.a].mesh.parts)).material
         for s, sign in ((d.lo, +1.0), (d.hi, -1.0)):
-            _wall_face(b, wall, wtile, "y" if d.axis == "x" else "x", s, sign,
-                       d.c - t2, d.c + t2, [], d.height)
+            _wall_face(
+                b,
+                wall,
+                wtile,
+                "y" if d.axis == "x" else "x",
+                s,
+                sign,
+                d.c - t2,
+                d.c + t2,
+                [],
+                d.height,
+            )
         lo, hi, c = d.lo, d.hi, d.c
         if d.axis == "x":
-            soffit = np.array([[c - t2, lo, d.height], [c + t2, lo, d.height],
-                               [c + t2, hi, d.height], [c - t2, hi, d.height]])
+            soffit = np.array(
+                [
+                    [c - t2, lo, d.height],
+                    [c + t2, lo, d.height],
+                    [c + t2, hi, d.height],
+                    [c - t2, hi, d.height],
+                ]
+            )
         else:
-            soffit = np.array([[lo, c - t2, d.height], [hi, c - t2, d.height],
-                               [hi, c + t2, d.height], [lo, c + t2, d.height]])
+            soffit = np.array(
+                [
+                    [lo, c - t2, d.height],
+                    [hi, c - t2, d.height],
+                    [hi, c + t2, d.height],
+                    [lo, c + t2, d.height],
+                ]
+            )
         b.quad(wall, soffit[::-1], np.array([0.0, 0.0, -1.0]), soffit[::-1, :2] / wtile)
         strip = soffit.copy()
         strip[:, 2] = 0.0

@@ -172,7 +172,7 @@ class _RoomSpace:
         free = self.walkable([fp])
         if free.mean() < 0.25:
             return False
-        n, labels = cv2.connectedComponents(free.astype(np.uint8), connectivity=8)
+        _n, labels = cv2.connectedComponents(free.astype(np.uint8), connectivity=8)
         # every door reaches one component, and that component holds most of the free floor
         near = []
         for r, c in self.door_cells:
@@ -191,7 +191,9 @@ class _RoomSpace:
         return int((labels == main).sum()) >= 0.6 * int(free.sum())
 
 
-def _wall_pose(space: _RoomSpace, wall: int, along: float, w: float, d: float) -> tuple[float, float, float]:
+def _wall_pose(
+    space: _RoomSpace, wall: int, along: float, w: float, d: float
+) -> tuple[float, float, float]:
     """(x, y, yaw) for a piece of local size w x d with its back against ``wall`` (0..3 = +y, -y,
     +x, -x side of the room) at fraction ``along`` of the wall."""
     r = space.inner
@@ -256,13 +258,26 @@ def _place_cushions(
         wy = host.y + s * lx + c * ly
         yaw = host.yaw + float(rng.uniform(-0.3, 0.3))
         out.append(
-            Placement(next_id + len(out), "cushion", "procedural#cushion", "Cushion", host.room,
-                      wx, wy, host.z + top, yaw, (cw, cd, ch), mesh)
+            Placement(
+                next_id + len(out),
+                "cushion",
+                "procedural#cushion",
+                "Cushion",
+                host.room,
+                wx,
+                wy,
+                host.z + top,
+                yaw,
+                (cw, cd, ch),
+                mesh,
+            )
         )
     return out
 
 
-def furnish(house: House, rng: np.random.Generator, pool: str, furniture: object) -> list[Placement]:
+def furnish(
+    house: House, rng: np.random.Generator, pool: str, furniture: object
+) -> list[Placement]:
     """Furniture for every room of ``house`` from the ``pool`` ("train", "val", "test").
 
     ``furniture`` is the ``sim.furniture`` module (``models_for``, ``load_mesh``, ``make_cushion``,
@@ -327,8 +342,19 @@ def _place_one(
                 continue
             x = float(rng.uniform(r.x0 + ww / 2 + 0.3, r.x1 - ww / 2 - 0.3))
             y = float(rng.uniform(r.y0 + dd / 2 + 0.3, r.y1 - dd / 2 - 0.3))
-        p = Placement(instance_id, category, m.key, m.name, room.index, x, y, m.elevation_m,
-                      yaw, (w, d, m.height_m), None)  # type: ignore[arg-type]
+        p = Placement(
+            instance_id,
+            category,
+            m.key,
+            m.name,
+            room.index,
+            x,
+            y,
+            m.elevation_m,
+            yaw,
+            (w, d, m.height_m),
+            None,
+        )  # type: ignore[arg-type]
         fp = p.footprint
         if space.fits(fp) and space.still_walkable(fp):
             p.mesh = furniture.load_mesh(m)  # type: ignore[attr-defined]
@@ -349,8 +375,19 @@ def _place_counter(
         if length < 1.2:
             continue
         x, y, yaw = _wall_pose(space, wall, float(rng.random()), length, depth)
-        p = Placement(instance_id, "counter", "procedural#counter", "Counter", room.index,
-                      x, y, 0.0, yaw, (length, depth, 0.9), None)  # type: ignore[arg-type]
+        p = Placement(
+            instance_id,
+            "counter",
+            "procedural#counter",
+            "Counter",
+            room.index,
+            x,
+            y,
+            0.0,
+            yaw,
+            (length, depth, 0.9),
+            None,
+        )  # type: ignore[arg-type]
         fp = p.footprint
         if space.fits(fp) and space.still_walkable(fp):
             p.mesh = furniture.make_counter(length, rng, depth_m=depth)  # type: ignore[attr-defined]
@@ -386,13 +423,26 @@ def _chairs_around(
     for x, y, yaw in [sides[i] for i in rng.permutation(4)]:
         if len(out) >= want:
             break
-        p = Placement(next_id + len(out), "chair", m.key, m.name, room.index, x, y,
-                      m.elevation_m, yaw, (m.width_m, m.depth_m, m.height_m), None)  # type: ignore[arg-type]
+        p = Placement(
+            next_id + len(out),
+            "chair",
+            m.key,
+            m.name,
+            room.index,
+            x,
+            y,
+            m.elevation_m,
+            yaw,
+            (m.width_m, m.depth_m, m.height_m),
+            None,
+        )  # type: ignore[arg-type]
         cfp = p.footprint
-        if (space.inner.contains(cfp) and not any(cfp.overlaps(t, 0.0) for t in space.taken
-                                                  if t != fp)
-                and not any(cfp.overlaps(k) for k in space.keep_clear)
-                and space.still_walkable(cfp)):
+        if (
+            space.inner.contains(cfp)
+            and not any(cfp.overlaps(t, 0.0) for t in space.taken if t != fp)
+            and not any(cfp.overlaps(k) for k in space.keep_clear)
+            and space.still_walkable(cfp)
+        ):
             p.mesh = furniture.load_mesh(m)  # type: ignore[attr-defined]
             space.taken.append(cfp)
             out.append(p)

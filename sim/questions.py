@@ -63,8 +63,9 @@ def intervals(steps: np.ndarray) -> list[list[int]]:
     return [[int(a), int(b)] for a, b in zip(starts, ends, strict=True)]
 
 
-def _question(kind: str, category: str, answers: list[int], seen: dict[int, np.ndarray],
-              candidates: list[int]) -> dict:
+def _question(
+    kind: str, category: str, answers: list[int], seen: dict[int, np.ndarray], candidates: list[int]
+) -> dict:
     text = {
         "spatial": f"where did you see the {category}?",
         "first": f"where did you first see the {category}?",
@@ -98,7 +99,9 @@ def generate_questions(seen: dict[int, np.ndarray], categories: dict[int, str]) 
         if len(inst) >= 2:
             first = min(int(seen[i][0]) for i in inst)
             last = max(int(seen[i][-1]) for i in inst)
-            out.append(_question("first", cat, [i for i in inst if seen[i][0] == first], seen, inst))
+            out.append(
+                _question("first", cat, [i for i in inst if seen[i][0] == first], seen, inst)
+            )
             out.append(_question("last", cat, [i for i in inst if seen[i][-1] == last], seen, inst))
     for k, q in enumerate(out):
         q["id"] = k

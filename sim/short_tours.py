@@ -54,19 +54,22 @@ def cut_short_tours(
     count: int,
     length: int = 20,
     size: int = 250,
+    starts: np.ndarray | None = None,
 ) -> list[ShortTour]:
     """``count`` random windows of ``length`` steps, each with its ``size`` x ``size`` crop.
 
     observed: per full-tour step, flat indices into ``geom``; instance_map: (rows, cols) uint16.
     Windows whose crop sees no instance are kept (questions may be empty): the caller filters.
+    ``starts`` fixes the windows' first steps instead of drawing them (then only the windows'
+    steps of ``observed`` are read).
     """
     if len(observed) < length:
         return []
     padded = np.zeros((max(geom.rows, size), max(geom.cols, size)), instance_map.dtype)
     padded[: geom.rows, : geom.cols] = instance_map
-    starts = rng.choice(
-        len(observed) - length + 1, size=min(count, len(observed) - length + 1), replace=False
-    )
+    if starts is None:
+        n = len(observed) - length + 1
+        starts = rng.choice(n, size=min(count, n), replace=False)
     out = []
     for s in sorted(int(v) for v in starts):
         cells = np.concatenate(observed[s : s + length])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import heapq
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -79,8 +80,11 @@ class WalkableGrid:
             fp = p.footprint
             if p.z > 1.2:  # wall-hung high enough to walk under
                 continue
-            self._fill(free, Rect(fp.x0 - radius_m, fp.y0 - radius_m,
-                                  fp.x1 + radius_m, fp.y1 + radius_m), 0)
+            self._fill(
+                free,
+                Rect(fp.x0 - radius_m, fp.y0 - radius_m, fp.x1 + radius_m, fp.y1 + radius_m),
+                0,
+            )
         self.free = free.astype(bool)
         # clearance in metres, for paths that keep away from obstacles
         self.clearance = cv2.distanceTransform(free, cv2.DIST_L2, 5) * GRID_M
@@ -116,8 +120,16 @@ class WalkableGrid:
         came: dict[tuple[int, int], tuple[int, int]] = {}
         gr, gc = goal
         heap = [(0.0, start)]
-        steps = ((1, 0, 1.0), (-1, 0, 1.0), (0, 1, 1.0), (0, -1, 1.0),
-                 (1, 1, 1.414), (1, -1, 1.414), (-1, 1, 1.414), (-1, -1, 1.414))
+        steps = (
+            (1, 0, 1.0),
+            (-1, 0, 1.0),
+            (0, 1, 1.0),
+            (0, -1, 1.0),
+            (1, 1, 1.414),
+            (1, -1, 1.414),
+            (-1, 1, 1.414),
+            (-1, -1, 1.414),
+        )
         while heap:
             _, cur = heapq.heappop(heap)
             if cur == goal:
@@ -153,8 +165,7 @@ class WalkableGrid:
         while i < len(path) - 1:
             j = len(path) - 1
             while j > i + 1 and (
-                not self.line_free(path[i], path[j])
-                or math.dist(path[i], path[j]) * GRID_M > 2.0
+                not self.line_free(path[i], path[j]) or math.dist(path[i], path[j]) * GRID_M > 2.0
             ):
                 j -= 1
             out.append(path[j])
@@ -162,12 +173,14 @@ class WalkableGrid:
         return out
 
 
-def _viewpoints(grid: WalkableGrid, house: House, cfg: TourConfig,
-                rng: np.random.Generator) -> list[list[tuple[int, int]]]:
+def _viewpoints(
+    grid: WalkableGrid, house: House, cfg: TourConfig, rng: np.random.Generator
+) -> list[list[tuple[int, int]]]:
     """Per room, a few free cells far from obstacles and from each other."""
     out = []
-    total = int(np.clip(round(house.area_m2 / cfg.m2_per_viewpoint), cfg.min_viewpoints,
-                        cfg.max_viewpoints))
+    total = int(
+        np.clip(round(house.area_m2 / cfg.m2_per_viewpoint), cfg.min_viewpoints, cfg.max_viewpoints)
+    )
     for room in house.rooms:
         r = room.rect
         r0, c0 = grid.cell(r.x0, r.y0)
@@ -256,7 +269,7 @@ class _Walker:
 def _legs(grid: WalkableGrid, waypoints: list[tuple[int, int]]) -> list[tuple[float, float]]:
     """Waypoints in metres with long segments cut into legs of at most ``MAX_LEG_M``."""
     out: list[tuple[float, float]] = []
-    for a, b in zip(waypoints, waypoints[1:], strict=False):
+    for a, b in itertools.pairwise(waypoints):
         (ax, ay), (bx, by) = grid.point(*a), grid.point(*b)
         n = max(1, math.ceil(math.hypot(bx - ax, by - ay) / MAX_LEG_M))
         out.extend((ax + (bx - ax) * k / n, ay + (by - ay) * k / n) for k in range(1, n + 1))
@@ -264,7 +277,10 @@ def _legs(grid: WalkableGrid, waypoints: list[tuple[int, int]]) -> list[tuple[fl
 
 
 def plan_tour(
-    house: House, placements: list[Placement], rng: np.random.Generator, cfg: TourConfig | None = None
+    house: House,
+    placements: list[Placement],
+    rng: np.random.Generator,
+    cfg: TourConfig | None = None,
 ) -> tuple[list[Pose2D], list[Action]]:
     """Poses (one per step, the first before any action) and the actions between them."""
     cfg = cfg or TourConfig()

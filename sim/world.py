@@ -83,12 +83,18 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
     m = 0.1
     cell = cfg.cell_m
     geom = MapGeometry.covering(
-        np.floor(-m / cell) * cell, np.floor(-m / cell) * cell, house.width + m, house.depth + m, cell
+        np.floor(-m / cell) * cell,
+        np.floor(-m / cell) * cell,
+        house.width + m,
+        house.depth + m,
+        cell,
     )
     return World(seed, split, cfg, house, placements, objects, lighting, poses2d, c2w, geom)
 
 
-def render_frames(world: World, renderer: Renderer, max_frames: int | None = None) -> Iterator[Frame]:
+def render_frames(
+    world: World, renderer: Renderer, max_frames: int | None = None
+) -> Iterator[Frame]:
     """Rendered frames of the tour, in order (the renderer must hold the world's scene)."""
     poses = world.c2w if max_frames is None else world.c2w[:max_frames]
     for c2w in poses:
@@ -133,8 +139,15 @@ def write_tour(
             frame = renderer.render(world.c2w[i])
             render_s += time.perf_counter() - t
             writer.write_frame(
-                TourFrame(i, i * FRAME_PERIOD_NS, frame.rgb, frame.depth_m, intr, world.c2w[i],
-                          frame.instance)
+                TourFrame(
+                    i,
+                    i * FRAME_PERIOD_NS,
+                    frame.rgb,
+                    frame.depth_m,
+                    intr,
+                    world.c2w[i],
+                    frame.instance,
+                )
             )
             observed.append(observed_cells(frame.depth_m, intr, world.c2w[i], world.geom))
             if progress is not None:

@@ -1,3 +1,39 @@
-"""emqa storage."""
+"""emqa storage: tour files (MCAP), the tour store (parts + SQLite index) and memory store."""
 
-__all__: list[str] = []
+from storage.exceptions import (
+    InvalidTour,
+    PartConflict,
+    PartOutOfOrder,
+    PartTooLarge,
+    StorageError,
+    TourNotFound,
+)
+from storage.memories import LRUCache, MemoryInfo, MemoryStore
+from storage.tours import (
+    TOUR_ID_PATTERN,
+    PartRecord,
+    PartScan,
+    TourRecord,
+    TourStatus,
+    TourStore,
+    scan_part,
+)
+
+__all__ = [
+    "TOUR_ID_PATTERN",
+    "InvalidTour",
+    "LRUCache",
+    "MemoryInfo",
+    "MemoryStore",
+    "PartConflict",
+    "PartOutOfOrder",
+    "PartRecord",
+    "PartScan",
+    "PartTooLarge",
+    "StorageError",
+    "TourNotFound",
+    "TourRecord",
+    "TourStatus",
+    "TourStore",
+    "scan_part",
+]

@@ -48,6 +48,7 @@ _ACCEPTED = {
 }
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
 _MAX_LOGGED_SKIPS = 10
+_MAX_QUATERNION_NORM_ERROR = 0.01
 
 
 def decode_image_gray16(data: bytes, what: str) -> np.ndarray:
@@ -115,6 +116,19 @@ def _decode_instances(schema: str, msg: dict[str, Any], what: str) -> np.ndarray
     return _raw_pixels(msg, "<u2", 1, what)[..., 0].astype(np.uint16)
 
 
+def _bad_pose(msg: dict[str, Any]) -> str | None:
+    """Why a FrameTransform is no rigid pose (non-finite values, a quaternion far from unit
+    norm), or None when it is one."""
+    t = np.asarray(msg["translation"], np.float64)  # (3,) x, y, z
+    q = np.asarray(msg["rotation"], np.float64)  # (4,) x, y, z, w
+    if not (np.isfinite(t).all() and np.isfinite(q).all()):
+        return f"non-finite pose: translation {t.tolist()}, rotation {q.tolist()}"
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > _MAX_QUATERNION_NORM_ERROR:
+        return f"rotation {q.tolist()} has norm {norm:.4g}, not a unit quaternion"
+    return None
+
+
 class _Track:
     """Messages of one topic sorted by stamp: (stamp_ns, seq, schema, decoded)."""
 
@@ -153,8 +167,9 @@ class _Track:
 class FrameAssembler:
     """Feed messages with ``add``; frames come out once the window has passed them."""
 
-    def __init__(self, tolerance_ns: int, max_pose_gap_ns: int) -> None:
+    def __init__(self, tolerance_ns: int, max_pose_gap_ns: int, strict: bool = False) -> None:
         self.tol = tolerance_ns
+        self.strict = strict
         self.gap = max_pose_gap_ns
         self.window = max(tolerance_ns, max_pose_gap_ns)
         self.tracks = {t: _Track() for t in _ACCEPTED}
@@ -188,6 +203,11 @@ class FrameAssembler:
             ] += 1
             return
         stamp = msg["stamp_ns"] or message.log_time
+        if topic == POSE_TOPIC and (why := _bad_pose(msg)) is not None:
+            if self.strict:
+                raise InvalidTour(f"{topic} at {stamp} ns: {why}")
+            self.ignored[f"{topic} {why}"] += 1
+            return
         self.seen[topic] += 1
         self.tracks[topic].add((stamp, message.sequence, schema, msg))
         if self.watermark is None or stamp > self.watermark:
@@ -199,6 +219,8 @@ class FrameAssembler:
             yield from self._flush(None)
 
     def _skip(self, why: str, stamp: int) -> None:  # returns None for `return self._skip(...)`
+        if self.strict:
+            raise InvalidTour(f"the colour frame at {stamp} ns is unusable: {why}")
         self.skipped[why] += 1
         if sum(self.skipped.values()) <= _MAX_LOGGED_SKIPS:
             log.warning("skipping the colour frame at %d ns: %s", stamp, why)
@@ -237,19 +259,20 @@ class FrameAssembler:
         self._last_index = index
         depth = self.tracks[DEPTH_TOPIC].nearest(t, self.tol)
         if depth is None:
-            return self._skip(f"no depth within {self.tol / 1e6:g} ms", t)
+            return self._skip(f"no depth ({DEPTH_TOPIC}) within {self.tol / 1e6:g} ms", t)
         try:
             c2w = self._pose(t)
         except ValueError as e:
             return self._skip(f"bad pose: {e}", t)
         if c2w is None:
             return self._skip(
-                f"no pose at that stamp nor neighbours within {self.gap / 1e6:g} ms", t
+                f"no pose ({POSE_TOPIC}) at that stamp nor neighbours within {self.gap / 1e6:g} ms",
+                t,
             )
         calib = self.tracks[CALIBRATION_TOPIC].before(t + self.tol, inclusive=True)
         calib = calib or self.tracks[CALIBRATION_TOPIC].after(t)
         if calib is None:
-            return self._skip("no calibration", t)
+            return self._skip(f"no calibration ({CALIBRATION_TOPIC})", t)
         where = f"frame at {t} ns"
         rgb = _decode_color(schema, msg, f"{COLOR_TOPIC} {where}")
         depth_m = _decode_depth(depth[2], depth[3], f"{DEPTH_TOPIC} {where}")

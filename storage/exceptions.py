@@ -1,12 +1,20 @@
 """Exceptions of the storage package.
 
 ``StorageError`` is the root; ``InvalidTour`` says a tour file cannot be used, with a reason that
-names what was found and what is missing (the HTTP layer maps it to 422).
+names what was found and what is missing (the HTTP layer maps it to 422). The others say what a
+tour store refused and why, with the offending values (404, 409 and 413 in the HTTP layer).
 """
 
 from __future__ import annotations
 
-__all__ = ["InvalidTour", "StorageError"]
+__all__ = [
+    "InvalidTour",
+    "PartConflict",
+    "PartOutOfOrder",
+    "PartTooLarge",
+    "StorageError",
+    "TourNotFound",
+]
 
 
 class StorageError(Exception):
@@ -19,3 +27,41 @@ class InvalidTour(StorageError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
+
+
+class TourNotFound(StorageError):
+    """No tour of that id (never made, or deleted)."""
+
+    def __init__(self, tour_id: str) -> None:
+        super().__init__(f"no tour with id {tour_id!r}")
+        self.tour_id = tour_id
+
+
+class PartOutOfOrder(StorageError):
+    """A part whose number is not the next one (a gap), or whose frames do not follow the
+    tour's frames in time."""
+
+    def __init__(self, tour_id: str, part: int, reason: str) -> None:
+        super().__init__(f"tour {tour_id!r}, part {part}: {reason}")
+        self.tour_id, self.part, self.reason = tour_id, part, reason
+
+
+class PartConflict(StorageError):
+    """A part number already stored with other content (a stored part never changes)."""
+
+    def __init__(self, tour_id: str, part: int, stored_sha256: str, sent_sha256: str) -> None:
+        super().__init__(
+            f"tour {tour_id!r} already has part {part} with other content "
+            f"(stored sha256 {stored_sha256[:16]}..., sent {sent_sha256[:16]}...); "
+            "a stored part never changes"
+        )
+        self.tour_id, self.part = tour_id, part
+
+
+class PartTooLarge(StorageError):
+    """A part larger than the store accepts."""
+
+    def __init__(self, limit_bytes: int, got_bytes: int | None = None) -> None:
+        got = f" (at least {got_bytes} bytes sent)" if got_bytes is not None else ""
+        super().__init__(f"a part may hold at most {limit_bytes} bytes{got}")
+        self.limit_bytes, self.got_bytes = limit_bytes, got_bytes

@@ -344,16 +344,19 @@ def read_frames(
     tolerance_s: float = 0.02,
     max_pose_gap_s: float = 0.5,
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+    strict: bool = False,
 ) -> Iterator[TourFrame]:
     """The frames of a tour, in stamp order, streaming.
 
     One frame per colour image: depth (and gt instances) within ``tolerance_s``, the pose of the
     same stamp or slerp/lerp between the neighbours when they are at most ``max_pose_gap_s``
     apart, the latest calibration. Frames lacking depth, pose or calibration are skipped with a
-    warning; a file with no usable frame raises InvalidTour naming what it holds.
+    warning; a file with no usable frame raises InvalidTour naming what it holds. With ``strict``
+    (what the service uses: nothing of a part is stored half) any unusable frame or pose message
+    raises InvalidTour instead of being skipped.
     """
     census = Census()
-    asm = FrameAssembler(int(tolerance_s * 1e9), int(max_pose_gap_s * 1e9))
+    asm = FrameAssembler(int(tolerance_s * 1e9), int(max_pose_gap_s * 1e9), strict)
     state: dict[str, Any] = {}
     for record in iter_records(
         src,

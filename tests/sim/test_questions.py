@@ -49,7 +49,7 @@ def test_spatial_question_for_one_to_five_instances():
 
 
 def test_first_last_need_two_instances_and_pick_as_the_paper():
-    """test that first/last questions need >= 2 seen instances and pick earliest first / latest last."""
+    """test that first/last need >= 2 seen instances and pick earliest first / latest last."""
     seen = {
         1: np.array([5, 6, 40]),  # first seen at 5, last at 40
         2: np.array([2, 3]),  # first seen at 2 -> the first; last at 3
@@ -100,8 +100,9 @@ def test_short_tours_crop_the_map_and_keep_step_windows():
     inst[300:310, 400:410] = 1  # a plant far from everything else
     inst[10:20, 10:20] = 2
     cells = [np.array([r * 500 + c for r in range(300, 310) for c in range(400, 410)])] * 30
-    tours = cut_short_tours(cells, inst, geom, {1: "plant", 2: "bed"}, np.random.default_rng(0),
-                            count=3, length=20)
+    tours = cut_short_tours(
+        cells, inst, geom, {1: "plant", 2: "bed"}, np.random.default_rng(0), count=3, length=20
+    )
     assert len(tours) == 3
     for t in tours:
         assert t.instance_map.shape == (250, 250) and len(t.observed) == 20

@@ -1,5 +1,6 @@
 """Furnishing and coverage tours."""
 
+import itertools
 import math
 
 import numpy as np
@@ -41,8 +42,11 @@ def test_rooms_get_their_furniture(seed):
         if p.category == "counter":
             assert types[p.room] is RoomType.KITCHEN
         if p.category == "cushion":
-            hosts = [h for h in by_id.values() if h.category in ("sofa", "bed", "chair")
-                     and h.footprint.overlaps(p.footprint)]
+            hosts = [
+                h
+                for h in by_id.values()
+                if h.category in ("sofa", "bed", "chair") and h.footprint.overlaps(p.footprint)
+            ]
             assert hosts and p.z > 0.1, p  # resting on the host, not the floor
     cats = {p.category for p in w.placements}
     assert {"sink", "counter", "sofa", "table"} <= cats
@@ -62,7 +66,7 @@ def test_tour_steps_are_the_papers_actions(small_world):
     """test that consecutive poses differ by one forward 10 cm step or one 9 degree turn."""
     poses = small_world.poses2d
     turns = forwards = 0
-    for a, b in zip(poses, poses[1:], strict=False):
+    for a, b in itertools.pairwise(poses):
         moved = math.hypot(b.x - a.x, b.y - a.y)
         dh = (b.heading - a.heading + math.pi) % (2 * math.pi) - math.pi
         if moved > 1e-9:

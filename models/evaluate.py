@@ -1,0 +1,492 @@
+"""Table 1 of the paper: every method on full held-out tours, scored in both output spaces.
+
+One pass over a tour's frames feeds every method. The shared encoder runs once a frame: its
+features update the scene memory (read by Ours, Ours+temporal, SMNetDecoder and, through the
+temporal channels, LangOnly) and fill 20-frame EgoBuffer chunks (each chunk's 250 x 250 answer
+map is stitched by pose as soon as the chunk is full); its segmentation logits update the
+EgoSemSeg map. After the pass every method gives one binary top-down answer per question
+(probability >= ``threshold`` for the learnt ones), moved onto the ground-truth grid: the memory
+grows on the lattice of world (0, 0), the ground truth has its own origin, both on the same
+2 cm lattice (`to_grid` checks it). Scores (`models.metrics`) count the tour's observed cells
+only. Egocentric: per question up to ``ego_frames`` frames, evenly spaced among those showing at
+least ``ego_min_pixels`` answer pixels, are read again and the top-down answer is carried to
+their pixels (`egocentric_lookup`); per-frame scores are averaged per question.
+
+The weights folder's layout and the untrained stand-ins are in `models._evalmodels`
+(`load_models`); a method whose files are missing is reported as skipped.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models._evalmodels import EGOBUFFER_MODES, Method, Models, RandomSizes, load_models
+from models.baselines import EgoBuffer, EgoSemSegMap, LangOnly, stitch_chunks
+from models.lingunet import LingUNet
+from models.memory import SceneMemory
+from models.metrics import (
+    EgoSampling,
+    QuestionScores,
+    answer_pixels,
+    score_tour,
+    summarise,
+    to_grid,
+)
+from models.pipeline import Frames, Pipeline
+from models.question import QuestionEncoder, parse_question
+from models.temporal import N_SEGMENTS
+from storage.conventions import MapGeometry, category_id
+from storage.tourfile import (
+    COLOR_TOPIC,
+    GroundTruth,
+    TourFrame,
+    read_frames,
+    read_ground_truth,
+    read_summary,
+)
+
+__all__ = [
+    "QUESTION_TYPES",
+    "EvalConfig",
+    "Method",
+    "Models",
+    "RandomSizes",
+    "evaluate",
+    "evaluate_tour",
+    "format_table",
+    "load_models",
+    "tour_files",
+]
+
+log = logging.getLogger(__name__)
+Progress = Callable[[str, int, int], None]
+QUESTION_TYPES = ("spatial", "first", "last")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """threshold: answer probability for a positive cell; ego_frames / ego_min_pixels: the
+    egocentric frames per question (K) and the answer pixels a frame needs; chunk_steps:
+    EgoBuffer chunk length; question_batch: questions per LingUNet call (bounds memory)."""
+
+    threshold: float = 0.5
+    ego_frames: int = 10
+    ego_min_pixels: int = 50
+    chunk_steps: int = 20
+    question_batch: int = 4
+
+
+# -- one tour -------------------------------------------------------------------------------
+class _Timer:
+    """Seconds spent per key (a method's name, or "shared")."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def time(self, key: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[key] += time.perf_counter() - t0
+
+
+def _question_encoder(head: Any) -> QuestionEncoder:
+    return head.question_encoder if isinstance(head, Pipeline) else head[1]
+
+
+CHANNELS_LAST = torch.channels_last
+
+
+def _frames(batch: list[TourFrame]) -> Frames:
+    """Tour frames as a channels-last `Frames` batch (what the channels-last encoder runs on)."""
+    rgb = np.stack([f.rgb for f in batch])  # (B, H, W, 3) uint8
+    depth = torch.from_numpy(np.stack([f.depth_m for f in batch]))[:, None].float()
+    return Frames(
+        rgb=(torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255.0).contiguous(
+            memory_format=CHANNELS_LAST
+        ),  # (B, 3, H, W)
+        depth_m=depth.contiguous(memory_format=CHANNELS_LAST),  # (B, 1, H, W)
+        c2w=torch.from_numpy(np.stack([f.c2w for f in batch])),  # (B, 4, 4) float64
+        intr=batch[0].intr,
+    )
+
+
+def _channels_last(models: Models) -> None:
+    """The convolutional modules in channels-last layout: about 1.4x (encoder) and 2x
+    (EgoBuffer decoders) faster on CPU, same results up to float rounding."""
+    if models.ingest is not None:
+        models.ingest.encoder.to(memory_format=CHANNELS_LAST)
+    for m in EGOBUFFER_MODES:
+        if m in models.heads:
+            models.heads[m][0].to(memory_format=CHANNELS_LAST)
+
+
+def _egobuffer_answers(net: EgoBuffer, feats: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Probabilities (Q, S, S) of one chunk feats (T, C, h, w) for questions q (Q, q_dim)."""
+    return torch.sigmoid(net.answer_batch(feats, q))
+
+
+def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.Tensor, ...]:
+    """`Pipeline.update_memory` for one encoder batch, keeping the encoder's outputs:
+    (seg_logits (B, K, H, W), feats (B, feat_dim, h, w))."""
+    logits, feats = pipe.encoder(frames.rgb, frames.depth_m)
+    pipe._grow_for(state, feats, frames)
+    proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom)
+    state.record(proj, pipe.memory_model.update(state.features, proj))
+    return logits, feats
+
+
+class _ChunkStitcher:
+    """EgoBuffer answers for consecutive ``steps``-frame chunks, each stitched onto ``geom``
+    (`stitch_chunks`: centred on the chunk's mean camera position, max on overlaps) as soon as
+    the chunk is full; `finish` runs the last, shorter chunk."""
+
+    def __init__(
+        self,
+        heads: dict[Method, tuple[EgoBuffer, torch.Tensor]],
+        geom: MapGeometry,
+        steps: int,
+        timer: _Timer,
+    ) -> None:
+        self.heads, self.geom, self.steps, self.timer = heads, geom, steps, timer
+        n_q = next(iter(heads.values()))[1].shape[0] if heads else 0
+        self.maps = {m: torch.zeros(n_q, geom.rows, geom.cols) for m in heads}  # (Q, R, Cc)
+        self.feats: list[torch.Tensor] = []  # (b, C, h, w) batches of the open chunk
+        self.c2w: list[torch.Tensor] = []  # (b, 4, 4)
+
+    def add(self, feats: torch.Tensor, c2w: torch.Tensor) -> None:
+        if not self.heads:
+            return
+        self.feats.append(feats)
+        self.c2w.append(c2w)
+        while sum(len(f) for f in self.feats) >= self.steps:
+            self._run(self.steps)
+
+    def finish(self) -> dict[Method, torch.Tensor]:
+        """(Q, rows, cols) answer probabilities per method."""
+        if self.feats:
+            self._run(sum(len(f) for f in self.feats))
+        return self.maps
+
+    def _run(self, n: int) -> None:
+        feats, c2w = torch.cat(self.feats), torch.cat(self.c2w)  # (T', C, h, w), (T', 4, 4)
+        self.feats = [feats[n:]] if len(feats) > n else []
+        self.c2w = [c2w[n:]] if len(c2w) > n else []
+        centre = c2w[:n, :2, 3].mean(0).numpy()[None]  # (1, 2) mean camera x, y
+        for m, (net, q) in self.heads.items():
+            with self.timer.time(m):
+                probs = _egobuffer_answers(net, feats[:n], q)  # (Q, S, S)
+                for i in range(len(probs)):
+                    placed = stitch_chunks(probs[i : i + 1], centre, self.geom)  # (R, Cc)
+                    torch.maximum(self.maps[m][i], placed, out=self.maps[m][i])
+
+
+def _reporting(
+    frames: Iterable[TourFrame], progress: Progress | None, label: str, total: int
+) -> Iterator[TourFrame]:
+    for k, frame in enumerate(frames):
+        if progress is not None:
+            progress(label, k + 1, max(total, k + 1))
+        yield frame
+
+
+@torch.no_grad()
+def evaluate_tour(
+    path: str | Path,
+    models: Models,
+    methods: Sequence[Method],
+    config: EvalConfig | None = None,
+    timer: _Timer | None = None,
+    progress: Progress | None = None,
+) -> dict[Method, list[QuestionScores]]:
+    """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions."""
+    cfg, timer = config or EvalConfig(), timer or _Timer()
+    pipe = models.ingest
+    if pipe is None:
+        raise ValueError("no encoder / memory weights: nothing can be evaluated")
+    gt = read_ground_truth(path)
+    if gt is None or gt.observed_map is None:
+        raise ValueError(f"{path} holds no ground truth (emqa.map and gt/observed_map)")
+    if not gt.questions:
+        return {m: [] for m in methods}
+    texts = [q["question"] for q in gt.questions]
+    answers = [np.asarray(q["answer_instances"], np.int64) for q in gt.questions]
+    q_emb = {
+        m: _question_encoder(models.heads[m]).encode_texts(texts)
+        for m in methods
+        if models.heads[m] is not None
+    }
+    n_frames = read_summary(path)["topics"].get(COLOR_TOPIC, {}).get("messages", 0)
+    label = Path(path).stem
+
+    state = pipe.new_state()
+    semseg = EgoSemSegMap(gt.geom) if Method.EGO_SEMSEG in methods else None
+    stitcher = _ChunkStitcher(
+        {m: (models.heads[m][0], q_emb[m]) for m in methods if m in EGOBUFFER_MODES},
+        gt.geom,
+        cfg.chunk_steps,
+        timer,
+    )
+    pixels: list[np.ndarray] = []  # per frame (Q,) answer pixels, for the egocentric frames
+
+    def run_batch(batch: list[TourFrame]) -> None:
+        frames = _frames(batch)
+        with timer.time("shared"):
+            logits, feats = _ingest(pipe, state, frames)
+        if semseg is not None:
+            with timer.time(Method.EGO_SEMSEG):
+                s = logits.shape[-2] // feats.shape[-2]  # labels at the memory's resolution
+                semseg.update(
+                    F.avg_pool2d(logits, s) if s > 1 else logits,
+                    frames.depth_m,
+                    frames.intr,
+                    frames.c2w,
+                )
+        stitcher.add(feats, frames.c2w)
+
+    batch: list[TourFrame] = []
+    for frame in _reporting(read_frames(path), progress, f"{label} ingest", n_frames):
+        pixels.append(answer_pixels(frame.instances, answers))
+        batch.append(frame)
+        if len(batch) == pipe.cfg.encode_batch:
+            run_batch(batch)
+            batch = []
+    if batch:
+        run_batch(batch)
+    preds = _topdown_predictions(
+        models, methods, state, gt, texts, q_emb, semseg, stitcher.finish(), cfg, timer
+    )
+    scores = score_tour(
+        lambda: _reporting(read_frames(path), progress, f"{label} egocentric", n_frames),
+        gt,
+        {m.value: p for m, p in preds.items()},
+        np.stack(pixels),
+        EgoSampling(cfg.ego_frames, cfg.ego_min_pixels),
+        pipe.cfg.max_above_camera_m,
+    )
+    return {m: scores[m.value] for m in methods}
+
+
+def _map_input(pipe: Pipeline, state: SceneMemory, temporal: Callable) -> torch.Tensor:
+    """`Pipeline.memory_input` with the temporal channels computed once for all methods."""
+    x = state.feature_map()  # (1, mem_dim, R, Cc)
+    if pipe.cfg.use_temporal:
+        x = torch.cat([x, temporal(pipe.cfg.n_segments)], dim=1)  # (1, mem_dim + S, R, Cc)
+    return x
+
+
+def _answer_probs(
+    net: LingUNet | LangOnly,
+    x: torch.Tensor,
+    q: torch.Tensor,
+    observed: torch.Tensor,
+    batch: int,
+) -> torch.Tensor:
+    """`Pipeline.answer_many` on a ready input, ``batch`` questions a call: x (1, C, R, Cc),
+    q (Q, q_dim) -> (Q, R, Cc) probabilities, 0 on unobserved cells."""
+    logits = torch.cat([net.answer_batch(x, q[i : i + batch]) for i in range(0, len(q), batch)])
+    return torch.sigmoid(logits) * observed.to(logits.dtype)
+
+
+def _topdown_predictions(
+    models: Models,
+    methods: Sequence[Method],
+    state: SceneMemory,
+    gt: GroundTruth,
+    texts: list[str],
+    q_emb: dict[Method, torch.Tensor],
+    semseg: EgoSemSegMap | None,
+    stitched: dict[Method, torch.Tensor],
+    cfg: EvalConfig,
+    timer: _Timer,
+) -> dict[Method, np.ndarray]:
+    """(Q, rows, cols) bool answers on the ground-truth grid, observed cells only."""
+    assert models.ingest is not None
+    cats = [parse_question(t).category for t in texts]
+    observed = state.observed_map()  # (R, Cc) on the memory's grid
+    temporal = functools.cache(state.temporal_map)  # (1, S, R, Cc), slow: once per tour
+    if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:
+        with timer.time("shared"):
+            temporal(N_SEGMENTS)
+    out: dict[Method, np.ndarray] = {}
+    for m in methods:
+        with timer.time(m):
+            head = models.heads[m]
+            if m in (Method.OURS, Method.OURS_TEMPORAL):
+                probs = _answer_probs(
+                    head.lingunet,
+                    _map_input(head, state, temporal),
+                    q_emb[m],
+                    observed,
+                    cfg.question_batch,
+                )
+                pred = to_grid((probs >= cfg.threshold).numpy(), state.geom, gt.geom)
+            elif m is Method.LANG_ONLY:
+                x = temporal(head[0].config.n_segments)  # (1, S, R, Cc)
+                probs = _answer_probs(head[0], x, q_emb[m], observed, cfg.question_batch)
+                pred = to_grid((probs >= cfg.threshold).numpy(), state.geom, gt.geom)
+            elif m is Method.SMNET_DECODER:  # `smnet_decoder_answer`, the decoder run once
+                decoded = models.ingest.memory_model.decode(state.feature_map())  # (1, K, R, Cc)
+                labels = (decoded[0].argmax(0) * observed).numpy()  # (R, Cc), 0 unobserved
+                ids = np.array([category_id(c) for c in cats])[:, None, None]  # (Q, 1, 1)
+                pred = to_grid(labels[None] == ids, state.geom, gt.geom)
+            elif m is Method.EGO_SEMSEG:
+                assert semseg is not None  # made on the ground-truth grid
+                pred = np.stack([semseg.answer(c).numpy() for c in cats])
+            else:
+                pred = (stitched[m] >= cfg.threshold).numpy()
+            out[m] = pred.astype(bool) & gt.observed_map
+    return out
+
+
+# -- the table ------------------------------------------------------------------------------
+@dataclass
+class _TourProgress:
+    progress: Progress | None
+    label: str
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.progress is not None:
+            self.progress(self.label, done, total)
+
+
+def tour_files(
+    split: str,
+    houses: int,
+    seed_base: int,
+    cache_dir: str | Path,
+    max_frames: int | None = None,
+    world: Any = None,
+    progress: Progress | None = None,
+) -> list[Path]:
+    """Tours of ``houses`` generated houses (seeds ``seed_base``, +1, ...) from ``split``'s
+    furniture pool, written by `sim.world.write_tour` as ``cache_dir/SPLIT-SEED-FRAMES.mcap``;
+    files already there are reused. ``world``: a `sim.world.WorldConfig` (default one)."""
+    from sim.world import WorldConfig, write_tour  # the renderer only when tours are written
+
+    cache = Path(cache_dir)
+    cache.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(houses):
+        seed = seed_base + k
+        path = cache / f"{split}-{seed:05d}-{max_frames if max_frames else 'all'}.mcap"
+        if not path.is_file():
+            log.info("writing %s", path)
+            tmp = path.with_suffix(".mcap.tmp")
+            report = _TourProgress(progress, f"{split} {seed} tour")
+            try:
+                write_tour(seed, tmp, split, world or WorldConfig(), max_frames, report)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            tmp.rename(path)
+        paths.append(path)
+    return paths
+
+
+def evaluate(
+    tours: Sequence[str | Path],
+    weights: str | Path | None = None,
+    *,
+    random_init: bool = False,
+    sizes: RandomSizes | None = None,
+    methods: Sequence[str] | None = None,
+    config: EvalConfig | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Every method (or those named in ``methods``) on the tour files' questions.
+
+    Returns ``{"houses", "questions", "weights", "random_init", "shared_s", "wall_s",
+    "cpu_s", "methods": {name: {"topdown", "egocentric", "by_type": {type: top-down metrics},
+    "wall_s"} or {"skipped": reason}}}``, metrics as `models.metrics.summarise` gives them
+    (fractions; egocentric over the questions that have egocentric frames). A method's
+    ``wall_s`` is the time in its own parts; the shared encoder + memory ingestion is
+    ``shared_s``, the whole run (file reading included) ``wall_s`` / ``cpu_s`` at the top.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    wanted = list(dict.fromkeys(Method(m) for m in methods)) if methods else list(Method)
+    models = load_models(weights, random_init, sizes)
+    _channels_last(models)
+    run = [m for m in wanted if m in models.heads]
+    timer = _Timer()
+    results: dict[Method, list[QuestionScores]] = {m: [] for m in run}
+    n_questions = 0
+    for k, path in enumerate(tours):
+        log.info("evaluating %s (%d/%d)", path, k + 1, len(tours))
+        if run:
+            tour = evaluate_tour(path, models, run, config, timer, progress)
+            for m, scores in tour.items():
+                results[m] += scores
+            n_questions += len(tour[run[0]])
+        else:
+            gt = read_ground_truth(path)
+            n_questions += len(gt.questions) if gt else 0
+    out: dict[str, Any] = {}
+    for m in wanted:
+        if m not in results:
+            out[m.value] = {"skipped": models.skipped.get(m, "not loaded")}
+            continue
+        scores = results[m]
+        out[m.value] = {
+            "topdown": summarise([s.topdown for s in scores]),
+            "egocentric": summarise([s.egocentric for s in scores if s.egocentric is not None]),
+            "by_type": {
+                t: summarise([s.topdown for s in scores if s.type == t]) for t in QUESTION_TYPES
+            },
+            "wall_s": round(timer.seconds.get(m, 0.0), 2),
+        }
+    return {
+        "houses": len(tours),
+        "questions": n_questions,
+        "weights": None if random_init else str(weights),
+        "random_init": random_init,
+        "shared_s": round(timer.seconds.get("shared", 0.0), 2),
+        "wall_s": round(time.perf_counter() - t0, 2),
+        "cpu_s": round(time.process_time() - c0, 2),
+        "methods": out,
+    }
+
+
+def _cell(d: dict[str, Any], key: str) -> str:
+    if d.get(key) is None:
+        return "-"
+    return f"{100 * d[key]:.2f} ± {100 * d[f'{key}_sem']:.2f}"
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """Table 1 as text (percent, mean ± s.e.), then the top-down metrics by question type."""
+    keys = ("iou", "recall", "precision")
+    w = max(len(m) for m in result["methods"]) + 2
+    head = f"{'':{w}}{'top-down':^42}{'egocentric':^42}"
+    sub = f"{'method':{w}}" + "".join(f"{k:>14}" for k in keys) * 2 + f"{'s':>8}"
+    lines = [f"{result['houses']} houses, {result['questions']} questions", head, sub]
+    for name, r in result["methods"].items():
+        if "skipped" in r:
+            lines.append(f"{name:{w}}skipped: {r['skipped']}")
+            continue
+        cells = [_cell(r[space], k) for space in ("topdown", "egocentric") for k in keys]
+        lines.append(f"{name:{w}}" + "".join(f"{c:>14}" for c in cells) + f"{r['wall_s']:>8.1f}")
+    lines += [
+        "",
+        f"{'':{w}}" + "".join(f"{t:^42}" for t in QUESTION_TYPES),
+        f"{'method':{w}}" + "".join(f"{k:>14}" for k in keys) * 3,
+    ]
+    for name, r in result["methods"].items():
+        if "skipped" not in r:
+            cells = [_cell(r["by_type"][t], k) for t in QUESTION_TYPES for k in keys]
+            lines.append(f"{name:{w}}" + "".join(f"{c:>14}" for c in cells))
+    return "\n".join(lines)

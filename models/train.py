@@ -1,0 +1,633 @@
+"""``emqa train``: the whole recipe, stage by stage, from tours the repo generates.
+
+Stages (each resumable: its state is saved every few minutes under ``OUT/.train/``):
+
+1. ``encoder``: RedNet-style RGB-D encoder, 13-class egocentric segmentation, pixel-wise CE.
+2. ``memory``: SMNet GRU + decoder on 20-step short tours with 250x250 crops, encoder frozen,
+   CE masked by the observed cells against the ground-truth top-down map.
+3. ``qa``: LingUNet + question LSTM on the short tours' questions, focal loss (gamma 2), Adam
+   lr 2e-4, weight decay 4e-4, gradient accumulation 4 (the appendix); three heads trained side by
+   side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly.
+
+Data: ``DATA/train/*.mcap`` (and ``DATA/val/*.mcap`` for the figures), made by
+``emqa sim dataset``. Output: a weights folder that ``Pipeline.from_dir`` loads, plus ``ours/``
+and ``langonly/`` for the evaluator, and ``train_log.json`` with what each stage measured.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode, LangOnly, LangOnlyConfig
+from models.data import HouseData, load_house, tour_files
+from models.encoder import EncoderConfig, RGBDEncoder
+from models.lingunet import LingUNet, LingUNetConfig
+from models.losses import masked_cross_entropy, sigmoid_focal_loss
+from models.memory import MemoryConfig, SceneMemory, SceneMemoryModel
+from models.pipeline import PipelineConfig
+from models.projection import project
+from models.question import QuestionEncoder
+from sim.groundtruth import observed_cells
+from sim.short_tours import ShortTour, cut_short_tours
+from storage.conventions import NUM_CLASSES
+
+__all__ = ["STAGES", "train"]
+
+log = logging.getLogger(__name__)
+STAGES = ("encoder", "memory", "qa", "egobuffer")
+SAVE_EVERY_S = 180.0
+SHORT_LEN = 20
+CROP = 250
+
+
+class _Stage:
+    """Time budget, resumable state and a log for one stage."""
+
+    def __init__(self, name: str, out: Path, minutes: float, say: Callable[[str], None]) -> None:
+        self.name, self.out, self.say = name, out, say
+        self.state_path = out / ".train" / f"{name}.pt"
+        self.state_path.parent.mkdir(parents=True, exist_ok=True)
+        self.budget_s = minutes * 60.0
+        self.prev_s = 0.0
+        self.step = 0
+        self.t0 = time.perf_counter()
+        self.last_save = self.t0
+
+    @property
+    def elapsed_s(self) -> float:
+        return self.prev_s + time.perf_counter() - self.t0
+
+    def done(self) -> bool:
+        return self.elapsed_s >= self.budget_s
+
+    def resume(self, modules: dict[str, torch.nn.Module | torch.optim.Optimizer]) -> None:
+        if not self.state_path.exists():
+            return
+        st = torch.load(self.state_path, weights_only=True)
+        for k, m in modules.items():
+            m.load_state_dict(st[k])
+        self.step, self.prev_s = int(st["step"]), float(st["elapsed_s"])
+        self.say(f"{self.name}: resumed at step {self.step} ({self.prev_s / 60:.1f} min done)")
+
+    def maybe_save(self, modules: dict, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not force and now - self.last_save < SAVE_EVERY_S:
+            return
+        self.last_save = now
+        st = {k: m.state_dict() for k, m in modules.items()}
+        st["step"], st["elapsed_s"] = self.step, self.elapsed_s
+        tmp = self.state_path.with_suffix(".tmp")
+        torch.save(st, tmp)
+        tmp.replace(self.state_path)
+
+
+def _houses(folder: Path, rng: np.random.Generator, every: int, observed: bool):
+    """Endless shuffled stream of loaded houses, the next one loading in a thread; the folder is
+    listed again after each pass, so tours written meanwhile join in."""
+    pool = ThreadPoolExecutor(1)
+    order: list[Path] = []
+
+    def nxt() -> Path:
+        if not order:
+            files = tour_files(folder)
+            order.extend(files[i] for i in rng.permutation(len(files)))
+        return order.pop()
+
+    fut = pool.submit(load_house, nxt(), every, None, observed)
+    while True:
+        house = fut.result()
+        fut = pool.submit(load_house, nxt(), every, None, observed)
+        yield house
+
+
+def _autocast() -> torch.autocast:
+    return torch.autocast("cpu", dtype=torch.bfloat16)
+
+
+# --- stage 1: encoder -----------------------------------------------------------------------
+
+
+def _seg_iou(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """Pixel accuracy and mean IoU over the classes present (void included)."""
+    ious = []
+    for c in range(NUM_CLASSES):
+        p, t = pred == c, target == c
+        union = (p | t).sum()
+        if t.any():
+            ious.append((p & t).sum() / union)
+    return {"pixel_acc": float((pred == target).mean()), "miou": float(np.mean(ious))}
+
+
+def _eval_encoder(model: RGBDEncoder, house: HouseData, n: int = 48) -> dict[str, float]:
+    model.eval()
+    idx = np.linspace(0, len(house) - 1, n).astype(int)
+    preds = []
+    with torch.no_grad(), _autocast():
+        for lo in range(0, n, 8):
+            rgb, depth = house.tensors(idx[lo : lo + 8])
+            preds.append(model(rgb, depth)[0].float().argmax(1).numpy())
+    model.train()
+    return _seg_iou(np.concatenate(preds), house.labels[idx])
+
+
+def train_encoder(
+    data: Path,
+    out: Path,
+    minutes: float,
+    say: Callable[[str], None],
+    batch: int = 16,
+    lr: float = 2e-3,
+    seed: int = 0,
+    crop: tuple[int, int] | None = (128, 160),
+) -> dict:
+    """Segmentation on random ``crop`` windows of the frames (None: whole frames)."""
+    st = _Stage("encoder", out, minutes, say)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = RGBDEncoder(EncoderConfig()).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    mods = {"model": model, "opt": opt}
+    st.resume(mods)
+    houses = _houses(data / "train", rng, every=3, observed=False)
+    weight = None
+    losses: list[float] = []
+    while not st.done():
+        house = next(houses)
+        if weight is None:  # rare classes count more: inverse square root of their frequency
+            freq = np.bincount(house.labels.reshape(-1), minlength=NUM_CLASSES) + 1.0
+            weight = torch.tensor((freq.sum() / freq) ** 0.5, dtype=torch.float32)
+            weight = (weight / weight.mean()).clamp(max=10.0)
+        for _ in range(30):
+            idx = rng.choice(len(house), batch, replace=False)
+            rgb, depth = house.tensors(idx)
+            labels = torch.from_numpy(house.labels[idx].astype(np.int64))
+            if crop is not None:  # a random window at full scale: 4x cheaper, same pixel size
+                ch, cw = crop
+                y0 = int(rng.integers(0, rgb.shape[-2] - ch + 1))
+                x0 = int(rng.integers(0, rgb.shape[-1] - cw + 1))
+                rgb = rgb[..., y0 : y0 + ch, x0 : x0 + cw]
+                depth = depth[..., y0 : y0 + ch, x0 : x0 + cw]
+                labels = labels[..., y0 : y0 + ch, x0 : x0 + cw]
+            if rng.random() < 0.5:  # mirror the view
+                rgb, depth, labels = rgb.flip(-1), depth.flip(-1), labels.flip(-1)
+            rgb = (rgb * float(rng.uniform(0.7, 1.3)) + float(rng.uniform(-0.08, 0.08))).clamp(0, 1)
+            frac = min(st.elapsed_s / st.budget_s, 1.0)  # cosine decay over the budget
+            for g in opt.param_groups:
+                g["lr"] = lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+            with _autocast():
+                logits = model(rgb, depth)[0]
+            loss = F.cross_entropy(logits.float(), labels, weight=weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            st.step += 1
+            losses.append(loss.item())
+            if st.step % 50 == 0:
+                say(
+                    f"encoder step {st.step} loss {np.mean(losses[-50:]):.3f} "
+                    f"{st.elapsed_s / 60:.1f}/{minutes:.0f} min"
+                )
+            st.maybe_save(mods)
+            if st.done():
+                break
+    st.maybe_save(mods, force=True)
+    model.eval()
+    model.save_checkpoint(out / "encoder.safetensors")
+    quality = _eval_encoder(model, load_house(tour_files(data / "val")[0], 5, None, False))
+    say(f"encoder done: {quality}")
+    return {
+        "steps": st.step,
+        "minutes": round(st.elapsed_s / 60, 1),
+        "val": quality,
+        "final_loss": float(np.mean(losses[-50:])) if losses else None,
+    }
+
+
+# --- stage 2: memory ------------------------------------------------------------------------
+
+
+def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder):
+    """Encoder features of a short tour's frames, and its ground-truth semantic crop."""
+    idx = np.arange(t.start, t.start + t.length)
+    rgb, depth = house.tensors(idx)
+    with torch.no_grad(), _autocast():
+        feats = encoder(rgb, depth)[1].float()  # (T, feat_dim, h, w)
+    sem = np.zeros((CROP, CROP), np.int64)
+    g = house.gt.semantic_map[t.row0 : t.row0 + CROP, t.col0 : t.col0 + CROP]
+    sem[: g.shape[0], : g.shape[1]] = g
+    return feats, depth, torch.from_numpy(house.c2w[idx]), torch.from_numpy(sem)
+
+
+def _short_tours(house: HouseData, rng: np.random.Generator, count: int) -> list[ShortTour]:
+    """``count`` random short tours; observed cells are computed for their frames only."""
+    n = len(house) - SHORT_LEN + 1
+    starts = rng.choice(n, size=min(count, n), replace=False)
+    empty = np.zeros(0, np.int64)
+    observed = [empty] * len(house)
+    for s in starts:
+        for i in range(s, s + SHORT_LEN):
+            if observed[i] is empty:
+                depth = house.depth_mm[i].astype(np.float32) / 1000.0
+                observed[i] = observed_cells(depth, house.intr, house.c2w[i], house.gt.geom)
+    return cut_short_tours(observed, house.gt.instance_map, house.gt.geom, house.categories,
+                           rng, count, SHORT_LEN, CROP, starts)  # fmt: skip
+
+
+def _build_memory(
+    model: SceneMemoryModel, feats, depth, c2w, house: HouseData, t: ShortTour, pcfg: PipelineConfig
+) -> tuple[SceneMemory, torch.Tensor]:
+    """A short tour's memory on its crop; returns (state, features after the update)."""
+    state = SceneMemory.create(model.config.mem_dim, t.geom, pcfg.temporal_bins)
+    h, w = feats.shape[-2:]
+    proj = project(feats, depth, house.intr.scaled(w, h), c2w, t.geom, pcfg.max_depth_m,
+                   pcfg.max_above_camera_m)  # fmt: skip
+    new = model.update(state.features, proj)
+    state.record(proj, new)
+    return state, new
+
+
+def train_memory(
+    data: Path,
+    out: Path,
+    minutes: float,
+    say: Callable[[str], None],
+    lr: float = 1e-3,
+    seed: int = 1,
+) -> dict:
+    st = _Stage("memory", out, minutes, say)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
+    # a 5x5 first decoder layer (SMNet: 7x7) halves the decoder's cost on this CPU
+    mcfg = MemoryConfig(feat_dim=encoder.config.feat_dim, first_kernel=5)
+    model = SceneMemoryModel(mcfg).train()
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    mods = {"model": model, "opt": opt}
+    st.resume(mods)
+    pcfg = PipelineConfig()
+    houses = _houses(data / "train", rng, every=1, observed=False)
+    losses: list[float] = []
+    while not st.done():
+        house = next(houses)
+        for t in _short_tours(house, rng, 10):
+            feats, depth, c2w, sem = _window_inputs(house, t, encoder)
+            state, new = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            g = t.geom
+            fmap = new.reshape(1, g.rows, g.cols, -1).permute(0, 3, 1, 2)  # (1, C, R, Cc)
+            logits = model.decode(fmap)
+            loss = masked_cross_entropy(logits, sem[None], state.observed_map()[None])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            st.step += 1
+            losses.append(loss.item())
+            if st.step % 20 == 0:
+                say(
+                    f"memory step {st.step} loss {np.mean(losses[-20:]):.3f} "
+                    f"{st.elapsed_s / 60:.1f}/{minutes:.0f} min"
+                )
+            st.maybe_save(mods)
+            if st.done():
+                break
+    st.maybe_save(mods, force=True)
+    model.eval()
+    model.save_checkpoint(out / "memory.safetensors")
+    val = load_house(tour_files(data / "val")[0], observed=False)
+    quality = _eval_memory(encoder, model, val, pcfg)
+    say(f"memory done: {quality}")
+    return {
+        "steps": st.step,
+        "minutes": round(st.elapsed_s / 60, 1),
+        "val": quality,
+        "final_loss": float(np.mean(losses[-20:])) if losses else None,
+    }
+
+
+@torch.no_grad()
+def _eval_memory(encoder, model, house: HouseData, pcfg: PipelineConfig, n: int = 12) -> dict:
+    """Top-down semantic accuracy / mIoU on the observed cells of val short tours."""
+    preds, targets = [], []
+    for t in _short_tours(house, np.random.default_rng(7), n):
+        feats, depth, c2w, sem = _window_inputs(house, t, encoder)
+        state, _new = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+        logits = model.decode(state.feature_map())
+        obs = state.observed_map().numpy()
+        preds.append(logits.argmax(1)[0].numpy()[obs])
+        targets.append(sem.numpy()[obs])
+    return _seg_iou(np.concatenate(preds), np.concatenate(targets))
+
+
+# --- stage 3: question answering ------------------------------------------------------------
+
+
+def _qa_samples(house: HouseData, encoder, model, rng, count: int, pcfg: PipelineConfig) -> list:
+    """(memory fp16 (1, C, R, Cc), temporal uint8 (1, S, R, Cc), questions, targets (Q, R, Cc))
+    for short tours of a house that ask something."""
+    out = []
+    with torch.no_grad():
+        for t in _short_tours(house, rng, count):
+            if not t.questions:
+                continue
+            feats, depth, c2w, _ = _window_inputs(house, t, encoder)
+            state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            obs = np.zeros(CROP * CROP, bool)
+            for o in t.observed:
+                obs[o] = True
+            obs = obs.reshape(CROP, CROP)
+            targets = np.stack([np.isin(t.instance_map, q["answer_instances"]) & obs
+                                for q in t.questions])  # fmt: skip
+            out.append(
+                (
+                    state.feature_map().half(),
+                    state.temporal_map(pcfg.n_segments).to(torch.uint8),
+                    [q["question"] for q in t.questions],
+                    torch.from_numpy(targets),
+                )
+            )
+    return out
+
+
+def _qa_heads(
+    mem_dim: int, n_seg: int, prior: float
+) -> dict[str, tuple[torch.nn.Module, QuestionEncoder]]:
+    width = 32
+    return {
+        "ours+temporal": (
+            LingUNet(
+                LingUNetConfig(
+                    in_channels=mem_dim + n_seg, width=width, head_dim=width, prior=prior
+                )
+            ),
+            QuestionEncoder(),
+        ),
+        "ours": (
+            LingUNet(LingUNetConfig(in_channels=mem_dim, width=width, head_dim=width, prior=prior)),
+            QuestionEncoder(),
+        ),
+        "langonly": (LangOnly(LangOnlyConfig(n_segments=n_seg, prior=prior)), QuestionEncoder()),
+    }
+
+
+def _head_input(name: str, mem: torch.Tensor, temporal: torch.Tensor) -> torch.Tensor:
+    if name == "ours+temporal":
+        return torch.cat([mem.float(), temporal.float()], dim=1)
+    return mem.float() if name == "ours" else temporal.float()
+
+
+def _iou(pred: torch.Tensor, target: torch.Tensor) -> float:
+    inter = (pred & target).sum().item()
+    union = (pred | target).sum().item()
+    return inter / union if union else 1.0
+
+
+def train_qa(
+    data: Path,
+    out: Path,
+    minutes: float,
+    say: Callable[[str], None],
+    lr: float = 2e-4,
+    weight_decay: float = 4e-4,
+    accumulate: int = 4,
+    houses_for_cache: int | None = None,
+    tours_per_house: int = 30,
+    seed: int = 2,
+) -> dict:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
+    model = SceneMemoryModel.from_checkpoint(out / "memory.safetensors").eval()
+    pcfg = PipelineConfig()
+    files = tour_files(data / "train")[:houses_for_cache]
+    cache: list = []
+    for i, f in enumerate(files):
+        house = load_house(f, observed=False)
+        cache += _qa_samples(house, encoder, model, rng, tours_per_house, pcfg)
+        say(f"qa: memories of house {i + 1}/{len(files)}: {len(cache)} short tours")
+    val = _qa_samples(load_house(tour_files(data / "val")[0], observed=False), encoder, model,
+                      np.random.default_rng(9), 16, pcfg)  # fmt: skip
+    # the budget counts training only, not the memories computed above
+    st = _Stage("qa", out, minutes, say)
+    pos = sum(float(s[3].float().mean()) for s in cache) / max(len(cache), 1)
+    heads = _qa_heads(model.config.mem_dim, pcfg.n_segments, max(pos, 1e-4))
+    opts = {
+        n: torch.optim.Adam([*h.parameters(), *q.parameters()], lr=lr, weight_decay=weight_decay)
+        for n, (h, q) in heads.items()
+    }
+    mods = {f"{n}.head": h for n, (h, _) in heads.items()}
+    mods |= {f"{n}.question": q for n, (_, q) in heads.items()}
+    mods |= {f"{n}.opt": o for n, o in opts.items()}
+    st.resume(mods)
+    losses: dict[str, list[float]] = {n: [] for n in heads}
+    while not st.done():
+        for k in rng.permutation(len(cache)):
+            mem, temporal, texts, targets = cache[k]
+            if rng.random() < 0.5:  # mirror the map (questions do not depend on handedness)
+                mem, temporal, targets = mem.flip(-1), temporal.flip(-1), targets.flip(-1)
+            for name, (head, qenc) in heads.items():
+                q = qenc.encode_texts(texts)  # (Q, q_dim)
+                with _autocast():
+                    logits = head.answer_batch(_head_input(name, mem, temporal), q)
+                loss = sigmoid_focal_loss(logits.float(), targets.float(), gamma=2.0)
+                (loss / accumulate).backward()
+                losses[name].append(loss.item())
+                if (st.step + 1) % accumulate == 0:
+                    opts[name].step()
+                    opts[name].zero_grad(set_to_none=True)
+            st.step += 1
+            if st.step % 40 == 0:
+                say(f"qa step {st.step} " + " ".join(
+                    f"{n} {np.mean(v[-40:]):.3f}" for n, v in losses.items())
+                    + f" {st.elapsed_s / 60:.1f}/{minutes:.0f} min")  # fmt: skip
+            st.maybe_save(mods)
+            if st.done():
+                break
+    st.maybe_save(mods, force=True)
+    quality = {}
+    for name, (head, qenc) in heads.items():
+        head.eval()
+        qenc.eval()
+        ious = []
+        with torch.no_grad():
+            for mem, temporal, texts, targets in val:
+                probs = torch.sigmoid(head.answer_batch(_head_input(name, mem, temporal),
+                                                        qenc.encode_texts(texts)))  # fmt: skip
+                for p, t in zip(probs >= 0.5, targets, strict=True):
+                    ious.append(_iou(p, t))
+        quality[name] = {
+            "short_tour_iou": float(np.mean(ious)) if ious else None,
+            "questions": len(ious),
+        }
+    say(f"qa done: {quality}")
+    # the pipeline folder (Ours+temporal) and the other heads beside it
+    head, qenc = heads["ours+temporal"]
+    head.save_checkpoint(out / "lingunet.safetensors")
+    qenc.save_checkpoint(out / "question.safetensors")
+    (out / "pipeline.json").write_text(json.dumps(asdict(pcfg), indent=1))
+    for name, sub, fname in (("ours", "ours", "lingunet"), ("langonly", "langonly", "langonly")):
+        d = out / sub
+        d.mkdir(exist_ok=True)
+        heads[name][0].save_checkpoint(d / f"{fname}.safetensors")
+        heads[name][1].save_checkpoint(d / "question.safetensors")
+    return {
+        "steps": st.step,
+        "minutes": round(st.elapsed_s / 60, 1),
+        "short_tours": len(cache),
+        "positive_fraction": pos,
+        "val": quality,
+    }
+
+
+# --- stage 4: the EgoBuffer baselines ---------------------------------------------------------
+
+
+def _camera_window(house: HouseData, t: ShortTour) -> tuple[int, int]:
+    """(row0, col0) of the CROP x CROP window centred on the short tour's mean camera position
+    (how the evaluator stitches EgoBuffer chunks back onto a tour's map)."""
+    g = house.gt.geom
+    xy = house.c2w[t.start : t.start + t.length, :2, 3].mean(axis=0)
+    c0 = round((xy[0] - g.origin_x) / g.cell_m - CROP / 2)
+    r0 = round((xy[1] - g.origin_y) / g.cell_m - CROP / 2)
+    return r0, c0
+
+
+def _egobuffer_targets(house: HouseData, t: ShortTour) -> torch.Tensor:
+    """(Q, CROP, CROP) answer masks of a short tour's questions on its camera-centred window."""
+    g = house.gt.geom
+    r0, c0 = _camera_window(house, t)
+    observed = np.zeros(g.rows * g.cols, bool)
+    for o in t.observed:  # crop cells back to full-map cells
+        r, c = np.divmod(o, CROP)
+        r, c = r + t.row0, c + t.col0
+        keep = (r < g.rows) & (c < g.cols)
+        observed[r[keep] * g.cols + c[keep]] = True
+    seen = observed.reshape(g.rows, g.cols)
+    out = np.zeros((len(t.questions), CROP, CROP), bool)
+    rs, cs = max(r0, 0), max(c0, 0)
+    re, ce = min(r0 + CROP, g.rows), min(c0 + CROP, g.cols)
+    if rs < re and cs < ce:
+        inst = house.gt.instance_map[rs:re, cs:ce]
+        for k, q in enumerate(t.questions):
+            out[k, rs - r0 : re - r0, cs - c0 : ce - c0] = (
+                np.isin(inst, q["answer_instances"]) & seen[rs:re, cs:ce]
+            )
+    return torch.from_numpy(out)
+
+
+def train_egobuffer(
+    data: Path,
+    out: Path,
+    minutes: float,
+    say: Callable[[str], None],
+    lr: float = 2e-4,
+    weight_decay: float = 4e-4,
+    accumulate: int = 4,
+    seed: int = 3,
+) -> dict:
+    """EgoBuffer-Avg/GRU/Attn side by side on the short tours' frames (encoder frozen)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
+    st = _Stage("egobuffer", out, minutes, say)
+    feat_dim = encoder.config.feat_dim
+    heads = {
+        m.value: (EgoBuffer(EgoBufferConfig(mode=m.value, feat_dim=feat_dim)), QuestionEncoder())
+        for m in EgoBufferMode
+    }
+    opts = {
+        n: torch.optim.Adam([*h.parameters(), *q.parameters()], lr=lr, weight_decay=weight_decay)
+        for n, (h, q) in heads.items()
+    }
+    mods = {f"{n}.head": h for n, (h, _) in heads.items()}
+    mods |= {f"{n}.question": q for n, (_, q) in heads.items()}
+    mods |= {f"{n}.opt": o for n, o in opts.items()}
+    st.resume(mods)
+    houses = _houses(data / "train", rng, every=1, observed=False)
+    losses: dict[str, list[float]] = {n: [] for n in heads}
+    while not st.done():
+        house = next(houses)
+        for t in _short_tours(house, rng, 12):
+            if not t.questions:
+                continue
+            feats = _window_inputs(house, t, encoder)[0]  # (T, C, h, w)
+            targets = _egobuffer_targets(house, t).float()
+            texts = [q["question"] for q in t.questions]
+            for name, (head, qenc) in heads.items():
+                logits = head.answer_batch(feats, qenc.encode_texts(texts))  # (Q, S, S)
+                loss = sigmoid_focal_loss(logits, targets, gamma=2.0)
+                (loss / accumulate).backward()
+                losses[name].append(loss.item())
+                if (st.step + 1) % accumulate == 0:
+                    opts[name].step()
+                    opts[name].zero_grad(set_to_none=True)
+            st.step += 1
+            if st.step % 20 == 0:
+                say(
+                    f"egobuffer step {st.step} "
+                    + " ".join(f"{n} {np.mean(v[-20:]):.3f}" for n, v in losses.items())
+                    + f" {st.elapsed_s / 60:.1f}/{minutes:.0f} min"
+                )
+            st.maybe_save(mods)
+            if st.done():
+                break
+    st.maybe_save(mods, force=True)
+    for name, (head, qenc) in heads.items():
+        d = out / f"egobuffer-{name}"
+        d.mkdir(exist_ok=True)
+        head.eval().save_checkpoint(d / "egobuffer.safetensors")
+        qenc.eval().save_checkpoint(d / "question.safetensors")
+    return {
+        "steps": st.step,
+        "minutes": round(st.elapsed_s / 60, 1),
+        "final_loss": {n: float(np.mean(v[-20:])) if v else None for n, v in losses.items()},
+    }
+
+
+def train(
+    data: str | Path,
+    out: str | Path,
+    stages: list[str],
+    minutes: dict[str, float],
+    say: Callable[[str], None] = log.info,
+    restart: bool = False,
+) -> dict:
+    """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``."""
+    data, out = Path(data), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "train_log.json"
+    record = json.loads(log_path.read_text()) if log_path.exists() else {}
+    outputs = {
+        "encoder": "encoder.safetensors",
+        "memory": "memory.safetensors",
+        "qa": "lingunet.safetensors",
+        "egobuffer": "egobuffer-attn/egobuffer.safetensors",
+    }
+    fns = {
+        "encoder": train_encoder,
+        "memory": train_memory,
+        "qa": train_qa,
+        "egobuffer": train_egobuffer,
+    }
+    for stage in stages:
+        if (out / outputs[stage]).exists() and not restart and stage in record:
+            say(f"{stage}: already trained ({out / outputs[stage]}), skipped")
+            continue
+        if restart:
+            (out / ".train" / f"{stage}.pt").unlink(missing_ok=True)
+        t0 = time.time()
+        result = fns[stage](data, out, minutes[stage], say)
+        result["data"] = str(data)
+        result["wall_s"] = round(time.time() - t0, 1)
+        record[stage] = result
+        log_path.write_text(json.dumps(record, indent=1) + "\n")
+    return record

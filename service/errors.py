@@ -1,0 +1,117 @@
+"""The service's exceptions and the one handler that turns every error into JSON.
+
+Storage and model errors map to 404/409/413/422 by class; request-validation errors to 422
+with pydantic's details; anything unforeseen to a JSON 500 (logged).
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+
+from models.question import QuestionError
+from storage.exceptions import (
+    InvalidTour,
+    PartConflict,
+    PartOutOfOrder,
+    PartTooLarge,
+    TourNotFound,
+)
+
+__all__ = [
+    "BodyTimeout",
+    "FrameOutOfRange",
+    "MemoryEmpty",
+    "ServiceError",
+    "UnsupportedMediaType",
+    "install_error_handlers",
+]
+
+log = logging.getLogger(__name__)
+
+
+class ServiceError(Exception):
+    """Base of the errors the service itself raises."""
+
+
+class MemoryEmpty(ServiceError):
+    def __init__(self, tour_id: str, frames_stored: int) -> None:
+        state = "its parts are being ingested" if frames_stored else "send frames first"
+        super().__init__(
+            f"tour {tour_id!r} has no frames in memory yet ({frames_stored} stored; {state})"
+        )
+
+
+class FrameOutOfRange(ServiceError):
+    def __init__(self, frames: list[int], n_frames: int, limit: int) -> None:
+        super().__init__(
+            f"frames {frames} not all in 0..{n_frames - 1} (the frames in memory), "
+            f"or more than {limit} asked"
+        )
+
+
+class UnsupportedMediaType(ServiceError):
+    def __init__(self, got: str, allowed: tuple[str, ...]) -> None:
+        super().__init__(f"Content-Type {got!r} not accepted here; send one of {list(allowed)}")
+
+
+class BodyTimeout(ServiceError):
+    def __init__(self, idle_s: float, received: int) -> None:
+        super().__init__(f"no body data for {idle_s:g} s after {received} bytes; gave up")
+
+
+_STATUS: tuple[tuple[type[Exception], int], ...] = (
+    (TourNotFound, 404),
+    (PartOutOfOrder, 409),
+    (PartConflict, 409),
+    (MemoryEmpty, 409),
+    (PartTooLarge, 413),
+    (UnsupportedMediaType, 415),
+    (BodyTimeout, 408),
+    (InvalidTour, 422),
+    (QuestionError, 422),
+    (FrameOutOfRange, 422),
+    (ClientDisconnect, 400),
+)
+
+
+def _body(name: str, message: str, status: int, detail: object = None) -> JSONResponse:
+    return JSONResponse({"error": name, "message": message, "detail": detail}, status_code=status)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    async def known(request: Request, exc: Exception) -> JSONResponse:
+        status = next(s for cls, s in _STATUS if isinstance(exc, cls))
+        return _body(type(exc).__name__, str(exc), status)
+
+    async def validation(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        errors = exc.errors()
+        parts = [
+            f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg', '')}" for e in errors
+        ]
+        detail = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in errors]
+        return _body("RequestValidationError", "; ".join(parts) or "invalid request", 422,
+                     detail)  # fmt: skip
+
+    async def http(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        message = str(exc.detail)
+        if exc.status_code == 404 and message == "Not Found":
+            message = f"no route {request.method} {request.url.path}"
+        return _body("HTTPException", message, exc.status_code)
+
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _body(type(exc).__name__, f"internal error: {exc}", 500)
+
+    for cls, _ in _STATUS:
+        app.add_exception_handler(cls, known)
+    app.add_exception_handler(RequestValidationError, validation)
+    app.add_exception_handler(StarletteHTTPException, http)
+    app.add_exception_handler(Exception, unexpected)

@@ -1,0 +1,44 @@
+"""The coloured top-down semantic map with a legend, as PNG."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from storage.conventions import CATEGORIES, map_to_image
+
+__all__ = ["PALETTE", "semantic_map_png"]
+
+# RGB per class id: 0 = observed but void, then CATEGORIES order.
+PALETTE = np.array(
+    [
+        (200, 200, 200), (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40),
+        (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34),
+        (23, 190, 207), (174, 199, 232), (255, 187, 120),
+    ],
+    np.uint8,
+)  # fmt: skip
+UNSEEN = np.array((40, 40, 40), np.uint8)
+_ROW_PX, _LEGEND_W = 18, 130
+
+
+def semantic_map_png(classes: np.ndarray, observed: np.ndarray) -> bytes:
+    """classes, observed: (rows, cols); world +y up in the image, legend on the right."""
+    rgb = PALETTE[classes]  # (rows, cols, 3)
+    rgb[~observed] = UNSEEN
+    img = map_to_image(rgb)  # north up
+    h = max(img.shape[0], _ROW_PX * (len(CATEGORIES) + 2))
+    canvas = np.full((h, img.shape[1] + _LEGEND_W, 3), 255, np.uint8)
+    canvas[: img.shape[0], : img.shape[1]] = img
+    x0 = img.shape[1] + 6
+    entries = [("unseen", UNSEEN), ("void", PALETTE[0])]
+    entries += [(name, PALETTE[i + 1]) for i, name in enumerate(CATEGORIES)]
+    for k, (name, colour) in enumerate(entries):
+        y = 4 + k * _ROW_PX
+        cv2.rectangle(canvas, (x0, y), (x0 + 12, y + 12), tuple(int(c) for c in colour), -1)
+        cv2.putText(canvas, name, (x0 + 18, y + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)  # fmt: skip
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("cannot encode the map as PNG")
+    return buf.tobytes()

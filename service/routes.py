@@ -1,0 +1,176 @@
+"""The HTTP routes: thin, each calling one `ServiceContext` operation (in a thread when it
+blocks)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.responses import FileResponse
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from service._upload import MCAP_TYPES, media_type, receive_bytes, receive_to_file, require_mcap
+from service.context import ServiceContext
+from service.errors import UnsupportedMediaType
+from service.schemas import (
+    AskRequest,
+    AskResponse,
+    ErrorBody,
+    Health,
+    PartAck,
+    TourCreate,
+    TourOut,
+    TourPage,
+)
+from storage.tours import TOUR_ID_PATTERN
+
+__all__ = ["router"]
+
+router = APIRouter()
+
+
+def get_ctx(request: Request) -> ServiceContext:
+    return request.app.state.ctx
+
+
+Ctx = Annotated[ServiceContext, Depends(get_ctx)]
+TourId = Annotated[str, Path(pattern=TOUR_ID_PATTERN, description="16 hex digits",
+                             examples=["3f9c0a1b2c3d4e5f"])]  # fmt: skip
+
+
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {c: {"model": ErrorBody} for c in codes}
+
+
+_MCAP_BODY: dict[str, Any] = {
+    "content": {
+        "application/octet-stream": {
+            "schema": {"type": "string", "format": "binary"},
+            "example": "(an MCAP tour file: emqa sim tour --seed 1 --out sample.mcap)",
+        }
+    },
+    "required": True,
+}
+_CREATE_BODY = {
+    "content": {
+        "application/json": {
+            "schema": TourCreate.model_json_schema(),
+            "example": {"name": "kitchen walk"},
+        },
+        **_MCAP_BODY["content"],
+    },
+    "required": False,
+}
+
+
+@router.get("/health", response_model=Health, summary="liveness")
+def health(ctx: Ctx, request: Request) -> Health:
+    return Health(status="ok", version=request.app.version, model=ctx.engine.version)
+
+
+@router.post(
+    "/tours", status_code=201, response_model=TourOut, summary="create a tour",
+    description="A JSON body (or none) creates an empty tour; an MCAP body "
+    "(application/octet-stream, streamed) creates the tour with it as part 1.",
+    openapi_extra={"requestBody": _CREATE_BODY}, responses=_errors(409, 413, 415, 422),
+)  # fmt: skip
+async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut:
+    s = ctx.settings
+    kind = media_type(request)
+    if kind in MCAP_TYPES:
+        rec = await run_in_threadpool(ctx.store.create, None)
+        try:
+            tmp = ctx.store.incoming_path(rec.id)
+            await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
+            ack = await run_in_threadpool(ctx.append_part, rec.id, 1, tmp)
+        except BaseException:
+            await run_in_threadpool(ctx.delete_tour, rec.id)  # nothing stored half
+            raise
+        out = ack.tour
+    elif kind in ("application/json", ""):
+        raw = await receive_bytes(request, s.max_json_bytes, s.body_idle_timeout_s)
+        try:
+            body = TourCreate.model_validate_json(raw) if raw.strip() else TourCreate()
+        except ValidationError as e:
+            from fastapi.exceptions import RequestValidationError
+
+            raise RequestValidationError(e.errors(include_url=False)) from None
+        out = ctx.tour_out(await run_in_threadpool(ctx.store.create, body.name))
+    else:
+        raise UnsupportedMediaType(kind, ("application/json", *MCAP_TYPES))
+    response.headers["Location"] = f"/tours/{out.id}"
+    return out
+
+
+@router.post(
+    "/tours/{tour_id}/frames", response_model=PartAck, status_code=201,
+    summary="append one MCAP part",
+    description="Parts are numbered from 1. The part is durable when answered (201). Sending "
+    "a stored part again with the same bytes changes nothing (200); a gap or other bytes "
+    "under a stored number is refused (409).",
+    openapi_extra={"requestBody": _MCAP_BODY},
+    responses={200: {"model": PartAck, "description": "already stored"},
+               **_errors(404, 408, 409, 413, 415, 422)},
+)  # fmt: skip
+async def append_part(
+    ctx: Ctx, request: Request, response: Response, tour_id: TourId,
+    part: Annotated[str, Query(pattern=r"^[1-9][0-9]{0,8}$", description="part number, from 1",
+                               examples=["1"])],
+) -> PartAck:  # fmt: skip
+    require_mcap(request)
+    n = int(part)
+    s = ctx.settings
+    await run_in_threadpool(ctx.store.check_next, tour_id, n)  # 404 / 409 before the body
+    tmp = ctx.store.incoming_path(tour_id)
+    await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
+    ack = await run_in_threadpool(ctx.append_part, tour_id, n, tmp)
+    if not ack.created:
+        response.status_code = 200
+    return ack
+
+
+@router.get("/tours", response_model=TourPage, summary="list tours (paged, oldest first)")
+def list_tours(
+    ctx: Ctx, offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+) -> TourPage:  # fmt: skip
+    return ctx.list_tours(offset, min(limit, ctx.settings.max_page_size))
+
+
+@router.get("/tours/{tour_id}", response_model=TourOut, responses=_errors(404))
+def get_tour(ctx: Ctx, tour_id: TourId) -> TourOut:
+    return ctx.get_tour(tour_id)
+
+
+@router.delete("/tours/{tour_id}", status_code=204, responses=_errors(404))
+def delete_tour(ctx: Ctx, tour_id: TourId) -> Response:
+    ctx.delete_tour(tour_id)
+    return Response(status_code=204)
+
+
+@router.post(
+    "/tours/{tour_id}/ask", response_model=AskResponse, summary="ask a question",
+    responses=_errors(404, 409, 422),
+)  # fmt: skip
+def ask(ctx: Ctx, tour_id: TourId, body: AskRequest) -> AskResponse:
+    return ctx.ask(tour_id, body)
+
+
+@router.get(
+    "/tours/{tour_id}/map.png", summary="predicted top-down semantic map with a legend",
+    response_class=Response, responses={200: {"content": {"image/png": {}}}, **_errors(404, 409)},
+)  # fmt: skip
+def map_png(ctx: Ctx, tour_id: TourId) -> Response:
+    return Response(ctx.map_png(tour_id), media_type="image/png")
+
+
+@router.get(
+    "/tours/{tour_id}/tour.mcap", summary="the stored recording as one MCAP file",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}, **_errors(404, 409)},
+)  # fmt: skip
+def tour_mcap(ctx: Ctx, tour_id: TourId) -> FileResponse:
+    path = ctx.tour_file(tour_id)
+    return FileResponse(path, media_type="application/octet-stream",
+                        filename=f"{tour_id}.mcap")  # fmt: skip

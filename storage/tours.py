@@ -1,0 +1,368 @@
+"""The tour store: MCAP parts under a data directory and a small SQLite index.
+
+Layout::
+
+    data_dir/index.sqlite3                    tours, parts, frame stamps (WAL, synchronous=FULL)
+    data_dir/tours/<id>/parts/000001.mcap     each acknowledged part, as received
+    data_dir/tours/<id>/memory-*.safetensors  the memory (``storage.memories``)
+
+A part is written to a temporary file beside its final name, validated, fsynced, renamed and its
+directory fsynced before its row is committed; only then is it acknowledged. Parts are numbered
+from 1 without gaps; sending a stored part again with the same bytes changes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import re
+import secrets
+import shutil
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+
+from storage._durable import commit, fsync_dir
+from storage.exceptions import InvalidTour, PartConflict, PartOutOfOrder, TourNotFound
+from storage.tourfile import TourFrame, read_frames
+
+__all__ = [
+    "TOUR_ID_PATTERN",
+    "PartRecord",
+    "PartScan",
+    "TourRecord",
+    "TourStatus",
+    "TourStore",
+    "scan_part",
+    "sha256_file",
+]
+
+TOUR_ID_PATTERN = r"^[0-9a-f]{16}$"
+_TOUR_ID = re.compile(TOUR_ID_PATTERN)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS tours (
+    id TEXT PRIMARY KEY,
+    name TEXT,
+    created_ns INTEGER NOT NULL,
+    parts INTEGER NOT NULL DEFAULT 0,
+    frames INTEGER NOT NULL DEFAULT 0,
+    last_stamp_ns INTEGER,
+    parts_in_memory INTEGER NOT NULL DEFAULT 0,
+    frames_in_memory INTEGER NOT NULL DEFAULT 0,
+    last_error TEXT
+);
+CREATE TABLE IF NOT EXISTS parts (
+    tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
+    part INTEGER NOT NULL,
+    sha256 TEXT NOT NULL,
+    bytes INTEGER NOT NULL,
+    frames INTEGER NOT NULL,
+    first_frame INTEGER NOT NULL,
+    first_stamp_ns INTEGER NOT NULL,
+    last_stamp_ns INTEGER NOT NULL,
+    PRIMARY KEY (tour_id, part)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS frames (
+    tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL,
+    stamp_ns INTEGER NOT NULL,
+    PRIMARY KEY (tour_id, idx)
+) WITHOUT ROWID;
+"""
+
+
+class TourStatus(StrEnum):
+    EMPTY = "empty"  # no part yet
+    INGESTING = "ingesting"  # parts stored that the memory does not hold yet
+    READY = "ready"  # the memory holds every stored part
+    FAILED = "failed"  # ingesting a stored part failed (see last_error)
+
+
+@dataclass(frozen=True)
+class TourRecord:
+    id: str
+    name: str | None
+    created_ns: int
+    parts: int
+    frames: int
+    last_stamp_ns: int | None
+    parts_in_memory: int
+    frames_in_memory: int
+    last_error: str | None
+
+    @property
+    def status(self) -> TourStatus:
+        if self.parts == 0:
+            return TourStatus.EMPTY
+        if self.parts_in_memory >= self.parts:
+            return TourStatus.READY
+        return TourStatus.FAILED if self.last_error else TourStatus.INGESTING
+
+
+@dataclass(frozen=True)
+class PartRecord:
+    tour_id: str
+    part: int
+    sha256: str
+    bytes: int
+    frames: int
+    first_frame: int  # tour-wide index of the part's first frame
+    first_stamp_ns: int
+    last_stamp_ns: int
+
+
+@dataclass(frozen=True)
+class PartScan:
+    """What validating a part found: the stamps of its frames, in order."""
+
+    stamps_ns: list[int]
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def scan_part(path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.04) -> PartScan:
+    """Read every frame of a part strictly (CRCs checked, any unusable frame refused, images
+    decoded); InvalidTour names the first problem."""
+    stamps: list[int] = []
+    for frame in read_frames(
+        path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s
+    ):
+        if stamps and frame.stamp_ns <= stamps[-1]:
+            raise InvalidTour(f"two colour frames at {frame.stamp_ns} ns; stamps must increase")
+        stamps.append(frame.stamp_ns)
+    return PartScan(stamps)
+
+
+def _record(row: sqlite3.Row) -> TourRecord:
+    return TourRecord(
+        row["id"], row["name"], row["created_ns"], row["parts"], row["frames"],
+        row["last_stamp_ns"], row["parts_in_memory"], row["frames_in_memory"], row["last_error"],
+    )  # fmt: skip
+
+
+def _part(row: sqlite3.Row) -> PartRecord:
+    return PartRecord(
+        row["tour_id"], row["part"], row["sha256"], row["bytes"], row["frames"],
+        row["first_frame"], row["first_stamp_ns"], row["last_stamp_ns"],
+    )  # fmt: skip
+
+
+class TourStore:
+    """Tours and their parts under ``data_dir`` (see the module docstring). Thread-safe."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.root = Path(data_dir)
+        self.tours_dir = self.root / "tours"
+        self.tours_dir.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(
+            self.root / "index.sqlite3", check_same_thread=False, isolation_level=None
+        )
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_SCHEMA)
+        self._lock = threading.RLock()
+        self._append_locks: dict[str, threading.Lock] = {}
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    @contextlib.contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+
+    def _query(self, sql: str, args: tuple = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    # -- tours ----------------------------------------------------------------------------
+    def tour_dir(self, tour_id: str) -> Path:
+        if not _TOUR_ID.match(tour_id):  # never build a path from an unchecked id
+            raise TourNotFound(tour_id)
+        return self.tours_dir / tour_id
+
+    def create(self, name: str | None = None) -> TourRecord:
+        tour_id = secrets.token_hex(8)
+        parts = self.tour_dir(tour_id) / "parts"
+        parts.mkdir(parents=True)
+        fsync_dir(parts.parent)
+        fsync_dir(self.tours_dir)
+        with self._tx() as db:
+            db.execute(
+                "INSERT INTO tours (id, name, created_ns) VALUES (?, ?, ?)",
+                (tour_id, name, time.time_ns()),
+            )
+        return self.get(tour_id)
+
+    def get(self, tour_id: str) -> TourRecord:
+        rows = self._query("SELECT * FROM tours WHERE id = ?", (tour_id,))
+        if not rows:
+            raise TourNotFound(tour_id)
+        return _record(rows[0])
+
+    def page(self, offset: int = 0, limit: int = 50) -> tuple[list[TourRecord], int]:
+        """A page of tours, oldest first, and the number of tours."""
+        rows = self._query(
+            "SELECT * FROM tours ORDER BY created_ns, id LIMIT ? OFFSET ?", (limit, offset)
+        )
+        total = self._query("SELECT COUNT(*) AS n FROM tours")[0]["n"]
+        return [_record(r) for r in rows], int(total)
+
+    def ids_behind(self) -> list[str]:
+        """Tours whose memory lacks stored parts and has no error (to ingest on start)."""
+        rows = self._query("SELECT id FROM tours WHERE parts_in_memory < parts ORDER BY created_ns")
+        return [r["id"] for r in rows]
+
+    def delete(self, tour_id: str) -> None:
+        d = self.tour_dir(tour_id)
+        with self._tx() as db:
+            if db.execute("DELETE FROM tours WHERE id = ?", (tour_id,)).rowcount == 0:
+                raise TourNotFound(tour_id)
+        trash = self.tours_dir / f".deleted-{tour_id}-{secrets.token_hex(4)}"
+        with contextlib.suppress(FileNotFoundError):
+            d.rename(trash)
+            shutil.rmtree(trash, ignore_errors=True)
+
+    # -- parts ----------------------------------------------------------------------------
+    def part_path(self, tour_id: str, part: int) -> Path:
+        return self.tour_dir(tour_id) / "parts" / f"{part:06d}.mcap"
+
+    def incoming_path(self, tour_id: str) -> Path:
+        """A fresh temporary file name for a part being received (exists check included)."""
+        self.get(tour_id)
+        return self.tour_dir(tour_id) / "parts" / f".incoming-{secrets.token_hex(6)}.tmp"
+
+    def parts(self, tour_id: str) -> list[PartRecord]:
+        rows = self._query("SELECT * FROM parts WHERE tour_id = ? ORDER BY part", (tour_id,))
+        return [_part(r) for r in rows]
+
+    def stored_part(self, tour_id: str, part: int) -> PartRecord | None:
+        rows = self._query("SELECT * FROM parts WHERE tour_id = ? AND part = ?", (tour_id, part))
+        return _part(rows[0]) if rows else None
+
+    def check_next(self, tour_id: str, part: int) -> None:
+        """Raise PartOutOfOrder when ``part`` is neither stored nor the next one."""
+        rec = self.get(tour_id)
+        if part > rec.parts + 1 or part < 1:
+            raise PartOutOfOrder(
+                tour_id, part, f"the tour has {rec.parts} parts; the next is {rec.parts + 1}"
+            )
+
+    def add_part(
+        self, tour_id: str, part: int, tmp: Path, scan: PartScan
+    ) -> tuple[PartRecord, bool]:
+        """Store the validated part file ``tmp`` as part ``part``; (record, True) when stored
+        now, (the stored record, False) when the same bytes were stored before. ``tmp`` is
+        consumed either way."""
+        try:
+            sha, size = sha256_file(tmp), tmp.stat().st_size
+            with self._append_lock(tour_id):
+                stored = self.stored_part(tour_id, part)
+                if stored is not None:
+                    if stored.sha256 != sha:
+                        raise PartConflict(tour_id, part, stored.sha256, sha)
+                    return stored, False
+                self.check_next(tour_id, part)
+                rec = self.get(tour_id)
+                if rec.last_stamp_ns is not None and scan.stamps_ns[0] <= rec.last_stamp_ns:
+                    raise PartOutOfOrder(
+                        tour_id, part,
+                        f"its first frame is at {scan.stamps_ns[0]} ns, not after the tour's "
+                        f"last frame at {rec.last_stamp_ns} ns",
+                    )  # fmt: skip
+                commit(tmp, self.part_path(tour_id, part))
+                new = PartRecord(tour_id, part, sha, size, len(scan.stamps_ns), rec.frames,
+                                 scan.stamps_ns[0], scan.stamps_ns[-1])  # fmt: skip
+                with self._tx() as db:
+                    db.execute(
+                        "INSERT INTO parts VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                        (tour_id, part, sha, size, new.frames, new.first_frame,
+                         new.first_stamp_ns, new.last_stamp_ns),
+                    )  # fmt: skip
+                    db.executemany(
+                        "INSERT INTO frames VALUES (?, ?, ?)",
+                        [(tour_id, rec.frames + i, s) for i, s in enumerate(scan.stamps_ns)],
+                    )
+                    db.execute(
+                        "UPDATE tours SET parts = ?, frames = frames + ?, last_stamp_ns = ? "
+                        "WHERE id = ?",
+                        (part, new.frames, new.last_stamp_ns, tour_id),
+                    )
+                return new, True
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def _append_lock(self, tour_id: str) -> threading.Lock:
+        with self._lock:
+            return self._append_locks.setdefault(tour_id, threading.Lock())
+
+    # -- frames ---------------------------------------------------------------------------
+    def frame_stamps(self, tour_id: str, indices: list[int]) -> dict[int, int]:
+        """Stamp (ns) of each tour-wide frame index that exists."""
+        if not indices:
+            return {}
+        marks = ",".join("?" * len(indices))
+        rows = self._query(
+            f"SELECT idx, stamp_ns FROM frames WHERE tour_id = ? AND idx IN ({marks})",
+            (tour_id, *indices),
+        )
+        return {r["idx"]: r["stamp_ns"] for r in rows}
+
+    def read_frames_at(self, tour_id: str, indices: list[int]) -> dict[int, TourFrame]:
+        """The stored frames of the given tour-wide indices (reading only the parts holding
+        them); TourFrame.index is set to the tour-wide index."""
+        want = set(indices)
+        out: dict[int, TourFrame] = {}
+        for p in self.parts(tour_id):
+            hit = {i for i in want if p.first_frame <= i < p.first_frame + p.frames}
+            if not hit:
+                continue
+            for k, frame in enumerate(read_frames(self.part_path(tour_id, p.part))):
+                if p.first_frame + k in hit:
+                    frame.index = p.first_frame + k
+                    out[frame.index] = frame
+                if len(out) == len(want) or p.first_frame + k >= max(hit):
+                    break
+        return out
+
+    def iter_part_frames(self, tour_id: str, part: int) -> Iterator[TourFrame]:
+        """The frames of one stored part with tour-wide indices."""
+        rec = self.stored_part(tour_id, part)
+        if rec is None:
+            raise TourNotFound(tour_id)
+        for k, frame in enumerate(read_frames(self.part_path(tour_id, part))):
+            frame.index = rec.first_frame + k
+            yield frame
+
+    # -- memory progress ------------------------------------------------------------------
+    def set_memory_progress(self, tour_id: str, parts: int, frames: int) -> None:
+        with self._tx() as db:
+            db.execute(
+                "UPDATE tours SET parts_in_memory = ?, frames_in_memory = ?, last_error = NULL "
+                "WHERE id = ?",
+                (parts, frames, tour_id),
+            )
+
+    def set_error(self, tour_id: str, message: str | None) -> None:
+        with self._tx() as db:
+            db.execute("UPDATE tours SET last_error = ? WHERE id = ?", (message, tour_id))

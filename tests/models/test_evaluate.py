@@ -1,0 +1,201 @@
+"""The evaluator: metrics by hand, grid alignment, the equivalences its shortcuts rely on, and one
+tiny generated house through every method."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from models._evalmodels import RandomSizes
+from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode
+from models.evaluate import Method, _egobuffer_answers, _ingest, _map_input, evaluate
+from models.metrics import (
+    EgoSampling,
+    MaskScores,
+    mask_scores,
+    mean_sem,
+    pick_frames,
+    score_tour,
+    summarise,
+    to_grid,
+)
+from models.pipeline import Frames
+from sim.house import HouseConfig
+from sim.world import WorldConfig, write_tour
+from storage.conventions import MapGeometry
+from storage.tourfile import read_frames, read_ground_truth
+from tests.models._model_helpers import TINY_ENCODER, TINY_MEMORY, random_frames, tiny_pipeline
+
+TINY_WORLD = WorldConfig(width=160, height=120, house=HouseConfig(max_rooms=3, max_area_m2=45))
+TINY_SIZES = RandomSizes(
+    TINY_ENCODER,
+    TINY_MEMORY,
+    8,
+    EgoBufferConfig(width=8, embed_dim=16, dec_width=4, map_size=50),
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_tour(tmp_path_factory: pytest.TempPathFactory):
+    """A 40-frame tour of a small house with its ground truth."""
+    path = tmp_path_factory.mktemp("eval") / "test-00007-40.mcap"
+    write_tour(7, path, "test", TINY_WORLD, max_frames=40)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_result(tiny_tour):
+    return evaluate([tiny_tour], random_init=True, sizes=TINY_SIZES)
+
+
+def test_mask_scores_match_hand_counts() -> None:
+    """test that IoU, precision and recall count intersection, union and sizes as by hand."""
+    pred = np.array([[1, 1, 0], [1, 0, 0]], bool)  # 3 cells
+    gt = np.array([[0, 1, 1], [1, 0, 0]], bool)  # 3 cells, 2 shared
+    s = mask_scores(pred, gt)
+    assert (s.iou, s.precision, s.recall) == pytest.approx((2 / 4, 2 / 3, 2 / 3))
+    valid = np.array([[0, 1, 1], [1, 1, 1]], bool)  # drops the predicted-only corner
+    s = mask_scores(pred, gt, valid)
+    assert (s.iou, s.precision, s.recall) == pytest.approx((2 / 3, 1.0, 2 / 3))
+
+
+def test_mask_scores_conventions_for_empty_masks() -> None:
+    """test that empty predictions score 0 precision and both-empty masks IoU 1."""
+    empty, gt = np.zeros((2, 2), bool), np.eye(2, dtype=bool)
+    assert mask_scores(empty, gt) == MaskScores(0.0, 0.0, 0.0)
+    assert mask_scores(empty, empty).iou == 1.0
+    with pytest.raises(ValueError, match="differ in shape"):
+        mask_scores(empty, np.zeros((3, 2), bool))
+
+
+def test_mean_sem_and_summarise_by_hand() -> None:
+    """test that the standard error is the sample std over sqrt(n), and empty lists are null."""
+    mean, sem = mean_sem([0.2, 0.4, 0.9])
+    assert mean == pytest.approx(0.5)
+    assert sem == pytest.approx(math.sqrt((0.09 + 0.01 + 0.16) / 2) / math.sqrt(3))
+    assert mean_sem([0.3]) == (0.3, 0.0)
+    s = summarise([MaskScores(1.0, 0.5, 0.25), MaskScores(0.0, 0.5, 0.75)])
+    assert (s["iou"], s["iou_sem"], s["precision_sem"], s["recall"], s["n"]) == pytest.approx(
+        (0.5, 0.5, 0.0, 0.5, 2)
+    )
+    assert summarise([])["iou"] is None
+
+
+def test_to_grid_puts_each_cell_at_its_world_position() -> None:
+    """test that a prediction on a shifted grid lands on the ground-truth cells of its points."""
+    dst = MapGeometry(-0.1, -0.1, 0.02, 40, 60)  # a ground-truth grid
+    src = MapGeometry(0.0, -1.0, 0.02, 100, 50)  # a memory grid on world (0, 0)'s lattice
+    x, y = np.array([0.31, 0.0, 0.95]), np.array([-0.05, 0.61, 0.4])  # world points
+    r, c = src.cells_of(x, y)
+    pred = np.zeros((src.rows, src.cols), bool)
+    pred[r, c] = True
+    out = to_grid(pred, src, dst)
+    rr, cc = dst.cells_of(x, y)
+    assert out.shape == (40, 60) and out.sum() == 3 and out[rr, cc].all()
+    # Cells of dst beyond src (x < 0) stay empty; src cells beyond dst (y >= 0.7) are cut off.
+    assert not out[:, :5].any() and to_grid(np.ones((1, 100, 50)), src, dst)[0].sum() == 40 * 50
+    with pytest.raises(ValueError, match="one lattice"):
+        to_grid(pred, replace(src, origin_x=0.01), dst)
+
+
+def test_pick_frames_spreads_over_the_qualifying_frames() -> None:
+    """test that up to K frames with enough answer pixels are taken, evenly spaced, ends kept."""
+    pixels = np.zeros(100, np.int64)
+    pixels[10:60] = 80
+    pixels[30] = 49  # too few
+    got = pick_frames(pixels, EgoSampling(frames=5, min_pixels=50))
+    assert len(got) == 5 and got[0] == 10 and got[-1] == 59 and (pixels[got] >= 50).all()
+    assert np.diff(got).min() >= 10
+    assert list(pick_frames(pixels[:12], EgoSampling(10, 50))) == [10, 11]
+
+
+@pytest.mark.parametrize("mode", list(EgoBufferMode))
+def test_egobuffer_chunk_answers_equal_the_forward_pass(mode: EgoBufferMode) -> None:
+    """test that the evaluator's shared-chunk EgoBuffer path equals EgoBuffer.forward."""
+    cfg = EgoBufferConfig(
+        mode=mode.value, feat_dim=8, width=8, embed_dim=16, q_dim=16, dec_width=4, map_size=50
+    )
+    net = EgoBuffer(cfg).eval()
+    feats, q = torch.randn(7, 8, 12, 16), torch.randn(3, 16)
+    with torch.no_grad():
+        want = torch.sigmoid(net(feats[None].expand(3, -1, -1, -1, -1), q))
+        got = _egobuffer_answers(net, feats, q)
+    torch.testing.assert_close(got, want)
+
+
+def test_ingest_equals_update_memory_and_map_input_equals_memory_input() -> None:
+    """test that ingesting with the encoder outputs kept builds the memory update_memory does."""
+    pipe = tiny_pipeline()
+    f = random_frames(10)
+    c2w = f.c2w.clone()
+    c2w[:, :2, 3] *= 0.2  # cameras within 0.4 m and depth within 1 m: a small map, fast
+    frames = Frames(f.rgb, f.depth_m * 0.3, c2w, f.intr)
+    a, b = pipe.new_state(), pipe.new_state()
+    pipe.update_memory(a, frames)
+    with torch.no_grad():
+        for lo in range(0, 10, 4):
+            part = frames.slice(lo, lo + 4)
+            logits, feats = _ingest(pipe, b, Frames(part.rgb, part.depth_m, part.c2w, part.intr))
+    assert logits.shape == (2, 13, 24, 32) and feats.shape[1] == TINY_ENCODER.feat_dim
+    assert a.geom == b.geom
+    torch.testing.assert_close(a.features, b.features)
+    assert torch.equal(a.observed, b.observed)
+    torch.testing.assert_close(_map_input(pipe, b, b.temporal_map), pipe.memory_input(a))
+
+
+def test_a_perfect_predictor_scores_one_through_a_shifted_grid(tiny_tour) -> None:
+    """test that the ground-truth answers, moved onto a memory-like grid and back, score IoU 1,
+    and that predictions one cell off score lower (the metric path can fail)."""
+    gt = read_ground_truth(tiny_tour)
+    assert gt is not None and gt.observed_map is not None and gt.questions
+    masks = np.stack(
+        [np.isin(gt.instance_map, q["answer_instances"]) & gt.observed_map for q in gt.questions]
+    )
+    mem = MapGeometry(-1.0, -2.0, gt.geom.cell_m, 400, 500)  # on world (0, 0)'s lattice
+    back = to_grid(to_grid(masks, gt.geom, mem), mem, gt.geom)
+    off = np.roll(back, 1, axis=-1)
+    scores = score_tour(lambda: read_frames(tiny_tour), gt, {"gt": back, "off": off})
+    perfect, shifted = scores["gt"], scores["off"]
+    assert len(perfect) == len(gt.questions)
+    assert all(s.topdown == MaskScores(1.0, 1.0, 1.0) for s in perfect)
+    assert np.mean([s.topdown.iou for s in shifted]) < 0.95
+    # Egocentric: the top-down answer carried to the frames' pixels covers most answer pixels.
+    ego = [s.egocentric for s in perfect if s.egocentric is not None]
+    assert ego and np.mean([e.recall for e in ego]) > 0.5 and np.mean([e.iou for e in ego]) > 0.3
+
+
+def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
+    """test that the result has every method with top-down, egocentric and per-type metrics in
+    [0, 1], standard errors, counts and timings, and serialises as strict JSON."""
+    r = tiny_result
+    json.dumps(r, allow_nan=False)
+    assert r["houses"] == 1 and r["questions"] > 0 and r["random_init"] is True
+    assert list(r["methods"]) == [m.value for m in Method]
+    for name, m in r["methods"].items():
+        assert "skipped" not in m, name
+        assert m["topdown"]["n"] == r["questions"] and m["wall_s"] >= 0
+        assert sum(m["by_type"][t]["n"] for t in ("spatial", "first", "last")) == r["questions"]
+        blocks = [m["topdown"], m["egocentric"], *(b for b in m["by_type"].values() if b["n"])]
+        for block in blocks:
+            for key in ("iou", "iou_sem", "recall", "recall_sem", "precision", "precision_sem"):
+                assert 0.0 <= block[key] <= 1.0, (name, key, block[key])
+
+
+def test_evaluate_skips_methods_without_weights(tiny_tour, tmp_path) -> None:
+    """test that missing weights skip a method with the missing path, and a subset can be run."""
+    empty = evaluate([tiny_tour], tmp_path, methods=["SMNetDecoder", "Ours"])
+    assert list(empty["methods"]) == ["SMNetDecoder", "Ours"]
+    assert empty["methods"]["SMNetDecoder"]["skipped"].startswith(f"no weights at {tmp_path}")
+    assert empty["questions"] > 0
+    tiny_pipeline().save_dir(tmp_path)  # the shared encoder + memory and Ours+temporal only
+    r = evaluate([tiny_tour], tmp_path, methods=["SMNetDecoder", "Ours", "Ours+temporal"])
+    assert r["methods"]["Ours"] == {
+        "skipped": f"no weights at {tmp_path / 'ours'}/lingunet.safetensors"
+    }
+    assert r["methods"]["SMNetDecoder"]["topdown"]["n"] == r["questions"]
+    assert r["methods"]["Ours+temporal"]["topdown"]["n"] == r["questions"]

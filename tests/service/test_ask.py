@@ -1,0 +1,160 @@
+"""Questions through TestClient: the answer's placement, regions, egocentric masks, growth with
+the tour, and memories that survive a restart (or are rebuilt when unusable)."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import cv2
+import numpy as np
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from tests.service._helpers import MCAP, create_with_parts, make_settings, wait_ready
+
+
+def _png(b64: str) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def _ask(client, tour_id: str, **body) -> dict:
+    r = client.post(f"/tours/{tour_id}/ask", json=body)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_a_topdown_answer_is_placed_on_the_tours_map(client, tour):
+    """test that the top-down mask is a rows x cols PNG placed like the tour's map."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    m = wait_ready(client, tour_id)["map"]
+    ans = _ask(client, tour_id, question="Where is my couch?")
+    assert ans["parsed"] == {"type": "spatial", "category": "sofa"}
+    td = ans["topdown"]
+    assert (td["origin_m"], td["cell_m"], td["rows"], td["cols"]) == (
+        m["origin_m"], m["cell_m"], m["rows"], m["cols"])  # fmt: skip
+    assert _png(td["png_base64"]).shape == (m["rows"], m["cols"])
+    assert ans["frames_in_memory"] == 16 and ans["model"].startswith("random-init-")
+
+
+def test_question_forms_and_synonyms_are_parsed(client, tour):
+    """test that the three forms and synonyms map onto type and category."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    cases = {
+        "where did you first see the bookcase?": ("first", "shelving"),
+        "When did you last see a dresser?": ("last", "drawers"),
+        "where did you see the washbasin": ("spatial", "sink"),
+        "where is my pillow?": ("spatial", "cushion"),
+    }
+    for q, (kind, cat) in cases.items():
+        assert _ask(client, tour_id, question=q)["parsed"] == {"type": kind, "category": cat}
+
+
+def test_instances_are_regions_of_the_mask_with_sightings(client, tour):
+    """test that instances are the mask's regions in metres with first/last frames seen."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    ans = _ask(client, tour_id, question="where did you see the chair?")
+    mask = _png(ans["topdown"]["png_base64"]) > 0
+    cell = ans["topdown"]["cell_m"]
+    assert ans["instances"], "the test threshold keeps every observed cell"
+    total = sum(i["area_m2"] for i in ans["instances"])
+    assert total <= mask.sum() * cell * cell + 1e-9
+    ox, oy = ans["topdown"]["origin_m"]
+    for inst in ans["instances"]:
+        x, y = inst["centroid_m"]
+        assert ox <= x <= ox + ans["topdown"]["cols"] * cell
+        assert oy <= y <= oy + ans["topdown"]["rows"] * cell
+        first, last = inst["first_seen"], inst["last_seen"]
+        assert 0 <= first["index"] <= last["index"] < 16
+        assert first["stamp_ns"] == first["index"] * 100_000_000  # the sim's 10 frames/s
+
+
+def test_egocentric_answers_default_to_where_it_was_seen(client, tour):
+    """test that an egocentric answer without frames draws masks in the sighting frames."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    ans = _ask(client, tour_id, question="where did you last see the table?", output="egocentric")
+    ego = ans["egocentric"]
+    assert 1 <= len(ego) <= 4
+    lasts = {i["last_seen"]["index"] for i in ans["instances"]}
+    for e in ego:
+        assert e["frame"]["index"] in lasts
+        assert _png(e["png_base64"]).shape == (e["height"], e["width"]) == (120, 160)
+
+
+def test_egocentric_answers_in_requested_frames(client, tour):
+    """test that an egocentric answer draws one mask per requested frame, in order."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    ans = _ask(client, tour_id, question="where is my sofa?", output="egocentric", frames=[15, 0])
+    assert [e["frame"]["index"] for e in ans["egocentric"]] == [15, 0]
+    assert all(_png(e["png_base64"]).any() for e in ans["egocentric"])
+
+
+def test_answers_change_as_the_memory_grows(client, tour):
+    """test that a question asked mid-tour and again after more parts sees a grown memory."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    q = "where did you last see the cushion?"
+    before = _ask(client, tour_id, question=q)
+    for k in (2, 3):
+        r = client.post(f"/tours/{tour_id}/frames?part={k}",
+                        content=tour.parts[k - 1].read_bytes(), headers=MCAP)  # fmt: skip
+        assert r.status_code == 201
+    wait_ready(client, tour_id)
+    after = _ask(client, tour_id, question=q)
+    assert (before["frames_in_memory"], after["frames_in_memory"]) == (16, 48)
+    area = [sum(i["area_m2"] for i in a["instances"]) for a in (before, after)]
+    assert area[1] > area[0]
+    assert max(i["last_seen"]["index"] for i in after["instances"]) >= 16
+
+
+def test_a_restart_loads_the_memory_instead_of_ingesting(tmp_path, tour):
+    """test that after a restart the tour is ready at once and answers the same."""
+    settings = make_settings(tmp_path / "data")
+    q = {"question": "where is my sofa?"}
+    with TestClient(create_app(settings)) as c:
+        tour_id = create_with_parts(c, tour.parts[:2])
+        wait_ready(c, tour_id)
+        first = c.post(f"/tours/{tour_id}/ask", json=q).json()
+    with TestClient(create_app(settings)) as c:
+        body = c.get(f"/tours/{tour_id}").json()
+        assert body["status"] == "ready" and body["ingest"]["running"] is False
+        again = c.post(f"/tours/{tour_id}/ask", json=q).json()
+    assert again["topdown"] == first["topdown"] and again["instances"] == first["instances"]
+
+
+def test_a_corrupt_memory_is_rebuilt_from_the_parts(tmp_path, tour):
+    """test that a memory failing its checksum is rebuilt and answers as before."""
+    settings = make_settings(tmp_path / "data")
+    q = {"question": "where is my sofa?"}
+    with TestClient(create_app(settings)) as c:
+        tour_id = create_with_parts(c, tour.parts[:1])
+        wait_ready(c, tour_id)
+        first = c.post(f"/tours/{tour_id}/ask", json=q).json()
+    d = settings.data_dir / "tours" / tour_id
+    mem = d / json.loads((d / "memory.json").read_text())["file"]
+    data = bytearray(mem.read_bytes())
+    data[-1] ^= 0xFF
+    mem.write_bytes(bytes(data))
+    with TestClient(create_app(settings)) as c:
+        c.get(f"/tours/{tour_id}/map.png")  # the first read finds the corrupt memory
+        assert wait_ready(c, tour_id)["frames_in_memory"] == 16
+        again = c.post(f"/tours/{tour_id}/ask", json=q).json()
+    assert again["topdown"] == first["topdown"]
+
+
+def test_a_memory_of_another_model_is_rebuilt(tmp_path, tour):
+    """test that a memory saved by another model version is rebuilt with the serving model."""
+    with TestClient(create_app(make_settings(tmp_path / "data"))) as c:
+        tour_id = create_with_parts(c, tour.parts[:1])
+        wait_ready(c, tour_id)
+        old_model = c.get("/health").json()["model"]
+    other = make_settings(tmp_path / "data", random_init_seed=1)
+    with TestClient(create_app(other)) as c:
+        c.post(f"/tours/{tour_id}/ask", json={"question": "where is my sofa?"})
+        assert wait_ready(c, tour_id)["frames_in_memory"] == 16
+        info = json.loads((other.data_dir / "tours" / tour_id / "memory.json").read_text())
+        assert info["model_version"] == c.get("/health").json()["model"] != old_model
