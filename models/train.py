@@ -141,6 +141,14 @@ def _eval_encoder(model: RGBDEncoder, house: HouseData, n: int = 48) -> dict[str
     return _seg_iou(np.concatenate(preds), house.labels[idx])
 
 
+def _class_weights(labels: np.ndarray, max_weight: float = 4.0) -> torch.Tensor:
+    """(NUM_CLASSES,) CE weights: void 1, a class (void frequency / its frequency) ** 0.25, at
+    most ``max_weight`` (classes absent from ``labels`` get the most)."""
+    freq = np.bincount(labels.reshape(-1), minlength=NUM_CLASSES).astype(np.float64)
+    w = (freq[0] / np.maximum(freq, 1.0)) ** 0.25
+    return torch.tensor(np.clip(w, 1.0, max_weight), dtype=torch.float32)
+
+
 def train_encoder(
     data: Path,
     out: Path,
@@ -164,10 +172,8 @@ def train_encoder(
     losses: list[float] = []
     while not st.done():
         house = next(houses)
-        if weight is None:  # rare classes count more: inverse square root of their frequency
-            freq = np.bincount(house.labels.reshape(-1), minlength=NUM_CLASSES) + 1.0
-            weight = torch.tensor((freq.sum() / freq) ** 0.5, dtype=torch.float32)
-            weight = (weight / weight.mean()).clamp(max=10.0)
+        if weight is None:
+            weight = _class_weights(house.labels)
         for _ in range(30):
             idx = rng.choice(len(house), batch, replace=False)
             rgb, depth = house.tensors(idx)
@@ -399,8 +405,8 @@ def train_qa(
     lr: float = 2e-4,
     weight_decay: float = 4e-4,
     accumulate: int = 4,
-    houses_for_cache: int | None = None,
-    tours_per_house: int = 30,
+    houses_for_cache: int | None = 12,
+    tours_per_house: int = 24,
     seed: int = 2,
 ) -> dict:
     torch.manual_seed(seed)

@@ -132,6 +132,6 @@ def _check_iou_with_shipped_weights(tmp_path: Path, tour, gt) -> None:
             png = base64.b64decode(td["png_base64"])
             pred = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED) > 0
             geom = MapGeometry(*td["origin_m"], td["cell_m"], td["rows"], td["cols"])
-            truth = np.isin(gt.instance_map, q["answer_instances"])
+            truth = np.isin(gt.instance_map, q["answer_instances"]) & gt.observed_map
             ious.append(iou_on_grid(pred, geom, truth, gt.geom))
     assert float(np.mean(ious)) >= MIN_MEAN_IOU, ious
