@@ -1,0 +1,30 @@
+"""The shipped weights against ground truth: a real regression test, small enough for CI."""
+
+from pathlib import Path
+
+import pytest
+
+from models.evaluate import evaluate, tour_files
+
+WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
+# measured with these very settings for the shipped weights: Ours+temporal 0.053, SMNetDecoder
+# 0.043 over 22 questions (docs/models.md); the bounds leave a margin below that
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.03, "SMNetDecoder": 0.02}
+
+pytestmark = pytest.mark.skipif(
+    not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"
+)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("heldout")
+    tours = tour_files("test", 1, 1000, cache, max_frames=300)
+    return evaluate(tours, WEIGHTS, methods=["Ours+temporal", "SMNetDecoder"])
+
+
+@pytest.mark.parametrize("method", sorted(MIN_TOPDOWN_IOU))
+def test_shipped_weights_reach_the_stated_iou(result, method):
+    """test that the shipped weights reach the stated top-down IoU on a held-out house."""
+    got = result["methods"][method]["topdown"]["iou"]
+    assert got >= MIN_TOPDOWN_IOU[method], (method, got)
