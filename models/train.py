@@ -80,6 +80,17 @@ class _Stage:
         self.step, self.prev_s = int(st["step"]), float(st["elapsed_s"])
         self.say(f"{self.name}: resumed at step {self.step} ({self.prev_s / 60:.1f} min done)")
 
+    def tick(self, modules: dict, losses: dict[str, list[float]], every: int) -> bool:
+        """Count a step, log the recent mean losses every ``every`` steps, save the state when
+        due; True when the budget is spent."""
+        self.step += 1
+        if self.step % every == 0:
+            recent = " ".join(f"{n} {np.mean(v[-every:]):.3f}" for n, v in losses.items() if v)
+            self.say(f"{self.name} step {self.step} {recent} "
+                     f"{self.elapsed_s / 60:.1f}/{self.budget_s / 60:.1f} min")  # fmt: skip
+        self.maybe_save(modules)
+        return self.done()
+
     def maybe_save(self, modules: dict, force: bool = False) -> None:
         now = time.perf_counter()
         if not force and now - self.last_save < SAVE_EVERY_S:
@@ -197,15 +208,8 @@ def train_encoder(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            st.step += 1
             losses.append(loss.item())
-            if st.step % 50 == 0:
-                say(
-                    f"encoder step {st.step} loss {np.mean(losses[-50:]):.3f} "
-                    f"{st.elapsed_s / 60:.1f}/{minutes:.0f} min"
-                )
-            st.maybe_save(mods)
-            if st.done():
+            if st.tick(mods, {"loss": losses}, 50):
                 break
     st.maybe_save(mods, force=True)
     model.eval()
@@ -296,15 +300,8 @@ def train_memory(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            st.step += 1
             losses.append(loss.item())
-            if st.step % 20 == 0:
-                say(
-                    f"memory step {st.step} loss {np.mean(losses[-20:]):.3f} "
-                    f"{st.elapsed_s / 60:.1f}/{minutes:.0f} min"
-                )
-            st.maybe_save(mods)
-            if st.done():
+            if st.tick(mods, {"loss": losses}, 20):
                 break
     st.maybe_save(mods, force=True)
     model.eval()
@@ -385,6 +382,20 @@ def _qa_heads(
     }
 
 
+def _optimise_heads(
+    heads: dict[str, tuple[torch.nn.Module, QuestionEncoder]], lr: float, weight_decay: float
+) -> tuple[dict[str, torch.optim.Optimizer], dict]:
+    """One Adam per (head, question encoder) pair, and everything a stage's state must hold."""
+    opts = {
+        n: torch.optim.Adam([*h.parameters(), *q.parameters()], lr=lr, weight_decay=weight_decay)
+        for n, (h, q) in heads.items()
+    }
+    mods: dict = {f"{n}.head": h for n, (h, _) in heads.items()}
+    mods |= {f"{n}.question": q for n, (_, q) in heads.items()}
+    mods |= {f"{n}.opt": o for n, o in opts.items()}
+    return opts, mods
+
+
 def _head_input(name: str, mem: torch.Tensor, temporal: torch.Tensor) -> torch.Tensor:
     if name == "ours+temporal":
         return torch.cat([mem.float(), temporal.float()], dim=1)
@@ -426,13 +437,7 @@ def train_qa(
     st = _Stage("qa", out, minutes, say)
     pos = sum(float(s[3].float().mean()) for s in cache) / max(len(cache), 1)
     heads = _qa_heads(model.config.mem_dim, pcfg.n_segments, max(pos, 1e-4))
-    opts = {
-        n: torch.optim.Adam([*h.parameters(), *q.parameters()], lr=lr, weight_decay=weight_decay)
-        for n, (h, q) in heads.items()
-    }
-    mods = {f"{n}.head": h for n, (h, _) in heads.items()}
-    mods |= {f"{n}.question": q for n, (_, q) in heads.items()}
-    mods |= {f"{n}.opt": o for n, o in opts.items()}
+    opts, mods = _optimise_heads(heads, lr, weight_decay)
     st.resume(mods)
     losses: dict[str, list[float]] = {n: [] for n in heads}
     while not st.done():
@@ -450,13 +455,7 @@ def train_qa(
                 if (st.step + 1) % accumulate == 0:
                     opts[name].step()
                     opts[name].zero_grad(set_to_none=True)
-            st.step += 1
-            if st.step % 40 == 0:
-                say(f"qa step {st.step} " + " ".join(
-                    f"{n} {np.mean(v[-40:]):.3f}" for n, v in losses.items())
-                    + f" {st.elapsed_s / 60:.1f}/{minutes:.0f} min")  # fmt: skip
-            st.maybe_save(mods)
-            if st.done():
+            if st.tick(mods, losses, 40):
                 break
     st.maybe_save(mods, force=True)
     quality = {}
@@ -550,13 +549,7 @@ def train_egobuffer(
         m.value: (EgoBuffer(EgoBufferConfig(mode=m.value, feat_dim=feat_dim)), QuestionEncoder())
         for m in EgoBufferMode
     }
-    opts = {
-        n: torch.optim.Adam([*h.parameters(), *q.parameters()], lr=lr, weight_decay=weight_decay)
-        for n, (h, q) in heads.items()
-    }
-    mods = {f"{n}.head": h for n, (h, _) in heads.items()}
-    mods |= {f"{n}.question": q for n, (_, q) in heads.items()}
-    mods |= {f"{n}.opt": o for n, o in opts.items()}
+    opts, mods = _optimise_heads(heads, lr, weight_decay)
     st.resume(mods)
     houses = _houses(data / "train", rng, every=1, observed=False)
     losses: dict[str, list[float]] = {n: [] for n in heads}
@@ -576,15 +569,7 @@ def train_egobuffer(
                 if (st.step + 1) % accumulate == 0:
                     opts[name].step()
                     opts[name].zero_grad(set_to_none=True)
-            st.step += 1
-            if st.step % 20 == 0:
-                say(
-                    f"egobuffer step {st.step} "
-                    + " ".join(f"{n} {np.mean(v[-20:]):.3f}" for n, v in losses.items())
-                    + f" {st.elapsed_s / 60:.1f}/{minutes:.0f} min"
-                )
-            st.maybe_save(mods)
-            if st.done():
+            if st.tick(mods, losses, 20):
                 break
     st.maybe_save(mods, force=True)
     for name, (head, qenc) in heads.items():
