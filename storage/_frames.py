@@ -218,12 +218,14 @@ class FrameAssembler:
         if self.watermark is not None:
             yield from self._flush(None)
 
-    def _skip(self, why: str, stamp: int) -> None:  # returns None for `return self._skip(...)`
+    def _skip(self, why: str, stamp: int) -> tuple | None:
+        """Count (or, when strict, raise) a skipped frame; None, for `return self._skip(...)`."""
         if self.strict:
             raise InvalidTour(f"the colour frame at {stamp} ns is unusable: {why}")
         self.skipped[why] += 1
         if sum(self.skipped.values()) <= _MAX_LOGGED_SKIPS:
             log.warning("skipping the colour frame at %d ns: %s", stamp, why)
+        return None
 
     def _flush(self, upto: int | None) -> Iterator[tuple]:
         colors = self.tracks[COLOR_TOPIC]

@@ -161,7 +161,7 @@ class TourWriter:
         self._jpeg_quality = int(jpeg_quality)
         self._calib_every = calibration_every_frame
         self._own = isinstance(out, (str, Path))
-        self._file: BinaryIO = open(out, "wb") if self._own else out  # type: ignore[arg-type]  # noqa: SIM115
+        self._file: BinaryIO = open(out, "wb") if self._own else out  # type: ignore[arg-type,assignment]  # noqa: SIM115
         self._writer = Writer(
             self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=True
         )
