@@ -300,8 +300,6 @@ def furnish(
                     for cushion in _place_cushions(p, rng, next_id, furniture):
                         placed.append(cushion)
                         next_id += 1
-                if category == "table" and room.type is RoomType.KITCHEN:
-                    pass
         if room.type is RoomType.KITCHEN:
             table = _place_one(space, room, "table", False, rng, pool, furniture, next_id)
             if table is not None:
