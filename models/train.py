@@ -35,6 +35,7 @@ from models.encoder import EncoderConfig, RGBDEncoder
 from models.lingunet import LingUNet, LingUNetConfig
 from models.losses import masked_cross_entropy, sigmoid_focal_loss
 from models.memory import MemoryConfig, SceneMemory, SceneMemoryModel
+from models.metrics import mask_scores
 from models.pipeline import PipelineConfig
 from models.projection import project
 from models.question import QuestionEncoder
@@ -402,12 +403,6 @@ def _head_input(name: str, mem: torch.Tensor, temporal: torch.Tensor) -> torch.T
     return mem.float() if name == "ours" else temporal.float()
 
 
-def _iou(pred: torch.Tensor, target: torch.Tensor) -> float:
-    inter = (pred & target).sum().item()
-    union = (pred | target).sum().item()
-    return inter / union if union else 1.0
-
-
 def train_qa(
     data: Path,
     out: Path,
@@ -468,7 +463,7 @@ def train_qa(
                 probs = torch.sigmoid(head.answer_batch(_head_input(name, mem, temporal),
                                                         qenc.encode_texts(texts)))  # fmt: skip
                 for p, t in zip(probs >= 0.5, targets, strict=True):
-                    ious.append(_iou(p, t))
+                    ious.append(mask_scores(p.numpy(), t.numpy()).iou)
         quality[name] = {
             "short_tour_iou": float(np.mean(ious)) if ious else None,
             "questions": len(ious),

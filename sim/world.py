@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,11 +21,11 @@ from sim.house import House, HouseConfig, build_structure, generate_house
 from sim.mesh import SceneObject
 from sim.placement import Placement, furnish, to_scene_objects
 from sim.questions import generate_questions, seen_steps
-from sim.render import Frame, Lighting, Renderer
+from sim.render import Lighting, Renderer
 from sim.tour import Pose2D, TourConfig, camera_pose, plan_tour
 from storage.conventions import CELL_M, Intrinsics, MapGeometry, category_id
 
-__all__ = ["World", "WorldConfig", "generate_world", "render_frames", "write_tour"]
+__all__ = ["World", "WorldConfig", "generate_world", "write_tour"]
 
 log = logging.getLogger(__name__)
 SPLITS = ("train", "val", "test")
@@ -90,15 +90,6 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
         cell,
     )
     return World(seed, split, cfg, house, placements, objects, lighting, poses2d, c2w, geom)
-
-
-def render_frames(
-    world: World, renderer: Renderer, max_frames: int | None = None
-) -> Iterator[Frame]:
-    """Rendered frames of the tour, in order (the renderer must hold the world's scene)."""
-    poses = world.c2w if max_frames is None else world.c2w[:max_frames]
-    for c2w in poses:
-        yield renderer.render(c2w)
 
 
 def write_tour(
