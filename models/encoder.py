@@ -7,8 +7,8 @@ encoder level and one 3x3 conv per level. The default widths (half a ResNet-18's
 per stage) cost ~1.3 GFLOP for a 240x320 frame (docs/models.md has the measured speeds).
 
 Shapes: ``rgb (B, 3, H, W)`` float in [0, 1], ``depth_m (B, 1, H, W)`` metres (0 = invalid) ->
-``seg_logits (B, 13, H, W)`` and ``feats (B, feat_dim, H/s, W/s)`` for ``s = out_stride``
-(rounded up: ``ceil(H/s)``).
+``seg_logits (B, 13, H, W)`` and ``feats (B, feat_dim, H'/s, W'/s)`` for ``s = out_stride`` and
+``H' = round(H * input_scale)`` (rounded up: ``ceil(H'/s)``).
 """
 
 from __future__ import annotations
@@ -38,7 +38,13 @@ class EncoderConfig:
     blocks: BasicBlocks per stage.
     stem_width: channels of the two stems (stride 2).
     feat_dim: channels of the feature map handed to the projection.
-    out_stride: 1, 2 or 4: resolution of the feature map relative to the input.
+    out_stride: 1, 2 or 4: resolution of the feature map relative to the (scaled) input.
+    input_scale: the frames are resized by this factor before the network (0.5: a 240x320 frame
+        runs at 120x160, a quarter of the cost, with the whole view as context); logits come
+        back at the frame's size, features at ``round(H * input_scale) / out_stride``.
+    feat_upsample: the feature map is enlarged bilinearly by this factor after the network (no
+        parameters: denser projection for the cost of an interpolation; training the
+        segmentation never pays for it).
     """
 
     widths: tuple[int, int, int, int] = (32, 64, 128, 256)
@@ -47,12 +53,16 @@ class EncoderConfig:
     feat_dim: int = 64
     out_stride: int = 2
     num_classes: int = NUM_CLASSES
+    input_scale: float = 1.0
+    feat_upsample: int = 1
 
     def __post_init__(self) -> None:
         if self.out_stride not in (1, 2, 4):
             raise ValueError(f"out_stride must be 1, 2 or 4, not {self.out_stride}")
         if len(self.widths) != 4 or len(self.blocks) != 4:
             raise ValueError(f"need four stages, got widths={self.widths} blocks={self.blocks}")
+        if not 0.1 <= self.input_scale <= 1.0:
+            raise ValueError(f"input_scale must be in [0.1, 1], not {self.input_scale}")
 
 
 def _conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
@@ -151,6 +161,33 @@ class RGBDEncoder(nn.Module, Checkpointable):
             raise ValueError(
                 f"rgb {tuple(rgb.shape)} and depth {tuple(depth_m.shape)} differ in size"
             )
+        out_size = rgb.shape[-2:]
+        rgb, depth_m = self.scale_input(rgb, depth_m)
+        logits, feats = self.forward_scaled(rgb, depth_m)
+        if logits.shape[-2:] != out_size:
+            logits = F.interpolate(logits, size=out_size, mode="bilinear", align_corners=False)
+        if self.config.feat_upsample != 1:
+            feats = F.interpolate(
+                feats, scale_factor=self.config.feat_upsample, mode="bilinear", align_corners=False
+            )
+        return logits, feats
+
+    def scale_input(
+        self, rgb: torch.Tensor, depth_m: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames resized by ``input_scale``: area for colour, nearest for depth (no mixing of
+        holes into valid depth)."""
+        if self.config.input_scale == 1.0:
+            return rgb, depth_m
+        size = tuple(max(1, round(n * self.config.input_scale)) for n in rgb.shape[-2:])
+        return (F.interpolate(rgb, size=size, mode="area"),
+                F.interpolate(depth_m, size=size, mode="nearest"))  # fmt: skip
+
+    def forward_scaled(
+        self, rgb: torch.Tensor, depth_m: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network on frames already at its input size: logits at that size, features at
+        its 1 / out_stride, before ``feat_upsample`` (training's cheap path)."""
         x_rgb = (rgb - self.rgb_mean) / self.rgb_std
         x_d = (depth_m - _DEPTH_MEAN_M) / _DEPTH_STD_M
         stem = self.rgb_stem(x_rgb) + self.depth_stem(x_d)  # (B, s, H/2, W/2): RedNet's fusion

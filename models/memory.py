@@ -171,13 +171,16 @@ class SceneMemory:
 @dataclass(frozen=True)
 class MemoryConfig:
     """feat_dim: egocentric feature channels in; mem_dim: memory channels; decoder_widths: the
-    decoder's conv widths (SMNet: 128, 64, 48, 48), the first with a ``first_kernel`` kernel."""
+    decoder's conv widths (SMNet: 128, 64, 48, 48), the first with a ``first_kernel`` kernel;
+    batch_norm: BN after each conv as SMNet (False: conv biases only, so a cell's class does not
+    depend on how much unobserved map a batch happened to hold, which BN's batch statistics do)."""
 
     feat_dim: int = 64
     mem_dim: int = 64
     decoder_widths: tuple[int, ...] = (64, 48, 48)
     first_kernel: int = 7
     num_classes: int = NUM_CLASSES
+    batch_norm: bool = True
 
 
 class SceneMemoryModel(nn.Module, Checkpointable):
@@ -195,11 +198,10 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         cin = cfg.mem_dim
         for i, w in enumerate(cfg.decoder_widths):
             k = cfg.first_kernel if i == 0 else 3
-            layers += [
-                nn.Conv2d(cin, w, k, 1, k // 2, bias=False),
-                nn.BatchNorm2d(w),
-                nn.ReLU(True),
-            ]
+            layers.append(nn.Conv2d(cin, w, k, 1, k // 2, bias=not cfg.batch_norm))
+            if cfg.batch_norm:
+                layers.append(nn.BatchNorm2d(w))
+            layers.append(nn.ReLU(True))
             cin = w
         layers.append(nn.Conv2d(cin, cfg.num_classes, 1))
         self.decoder = nn.Sequential(*layers)

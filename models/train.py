@@ -169,13 +169,17 @@ def train_encoder(
     batch: int = 16,
     lr: float = 2e-3,
     seed: int = 0,
-    crop: tuple[int, int] | None = (128, 160),
+    crop: tuple[int, int] | None = None,
+    input_scale: float = 0.5,
 ) -> dict:
-    """Segmentation on random ``crop`` windows of the frames (None: whole frames)."""
+    """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows)."""
     st = _Stage("encoder", out, minutes, say)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = RGBDEncoder(EncoderConfig()).train()
+    # 240x320 frames run at 120x160 with the whole view as context; features at stride 2 of
+    # that, enlarged bilinearly to 120x160 for the projection
+    cfg = EncoderConfig(input_scale=input_scale, out_stride=2, feat_upsample=2)
+    model = RGBDEncoder(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     mods = {"model": model, "opt": opt}
     st.resume(mods)
@@ -203,8 +207,12 @@ def train_encoder(
             frac = min(st.elapsed_s / st.budget_s, 1.0)  # cosine decay over the budget
             for g in opt.param_groups:
                 g["lr"] = lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+            if input_scale != 1.0:  # the loss at the network's size: 4x fewer pixels
+                rgb, depth = model.scale_input(rgb, depth)
+                labels = F.interpolate(labels[:, None].float(), size=rgb.shape[-2:],
+                                       mode="nearest")[:, 0].long()  # fmt: skip
             with _autocast():
-                logits = model(rgb, depth)[0]
+                logits = model.forward_scaled(rgb, depth)[0]
             loss = F.cross_entropy(logits.float(), labels, weight=weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -281,7 +289,7 @@ def train_memory(
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     # a 5x5 first decoder layer (SMNet: 7x7) halves the decoder's cost on this CPU
-    mcfg = MemoryConfig(feat_dim=encoder.config.feat_dim, first_kernel=5)
+    mcfg = MemoryConfig(feat_dim=encoder.config.feat_dim, first_kernel=5, batch_norm=False)
     model = SceneMemoryModel(mcfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     mods = {"model": model, "opt": opt}

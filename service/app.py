@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
 
 from service.context import ServiceContext
 from service.errors import install_error_handlers
@@ -15,6 +18,7 @@ from service.settings import Settings
 __all__ = ["VERSION", "create_app"]
 
 VERSION = "0.1.0"
+STATIC_DIR = Path(__file__).with_name("static")
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -39,4 +43,11 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.ctx = ctx
     install_error_handlers(app)
     app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        """The web page (plain HTML, CSS and JavaScript in service/static)."""
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
     return app

@@ -5,10 +5,13 @@ Everything here is synchronous and may block (disk, models); routes run it in a 
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
+import math
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -17,9 +20,9 @@ from models.question import QuestionType, parse_question
 from service.answers import AnswerBatcher, png_base64, regions
 from service.engine import MemoryEngine
 from service.errors import FrameOutOfRange, MemoryEmpty
-from service.export import merge_parts
+from service.export import AnswerProducts, TourProducts, merge_parts, write_export
 from service.ingest import MemoryManager
-from service.render import semantic_map_png
+from service.render import jpeg, semantic_map_png
 from service.schemas import (
     AskRequest,
     AskResponse,
@@ -55,6 +58,11 @@ class ServiceContext:
             workers=settings.ingest_workers, batch_frames=settings.ingest_batch_frames,
         )  # fmt: skip
         self.batcher = AnswerBatcher(self.engine, settings.ask_batch_window_ms / 1000.0)
+        self._upload_locks: dict[tuple[str, int], asyncio.Lock] = {}
+
+    def upload_lock(self, tour_id: str, part: int) -> asyncio.Lock:
+        """One writer at a time per resumable upload (the event loop's thread only)."""
+        return self._upload_locks.setdefault((tour_id, part), asyncio.Lock())
 
     def start(self) -> None:
         self.memories.start()
@@ -133,13 +141,65 @@ class ServiceContext:
                         old.unlink()
         return target
 
-    def map_png(self, tour_id: str) -> bytes:
-        self.store.get(tour_id)
+    def _ready_snapshot(self, tour_id: str):
+        rec = self.store.get(tour_id)
         snap = self.memories.snapshot(tour_id)
         if snap.frames == 0:
-            raise MemoryEmpty(tour_id, self.store.get(tour_id).frames)
+            raise MemoryEmpty(tour_id, rec.frames)
+        return snap
+
+    def map_png(self, tour_id: str, legend: bool = True, path: bool = False) -> bytes:
+        """The predicted semantic map; ``path``: with the camera path (start green, end red)."""
+        snap = self._ready_snapshot(tour_id)
         classes = self.engine.semantic_map(snap.state)
-        return semantic_map_png(classes, snap.state.observed_map().numpy())
+        cells = None
+        if path:
+            g = snap.state.geom
+            xyz = self.store.camera_path(tour_id)[: snap.frames]
+            cells = np.stack([(xyz[:, 1] - g.origin_y) / g.cell_m - 0.5,
+                              (xyz[:, 0] - g.origin_x) / g.cell_m - 0.5], 1)  # fmt: skip
+        return semantic_map_png(classes, snap.state.observed_map().numpy(), cells, legend)
+
+    def frame_jpeg(self, tour_id: str, index: int) -> bytes:
+        """The colour image of one stored frame."""
+        rec = self.store.get(tour_id)
+        if not 0 <= index < rec.frames:
+            raise FrameOutOfRange([index], rec.frames, 1)
+        return jpeg(self.store.read_frames_at(tour_id, [index])[index].rgb)
+
+    def export(self, tour_id: str, out: BinaryIO, max_mask_frames: int = 200) -> None:
+        """The recording plus the semantic map, observed cells, camera path and the answers to
+        every question asked so far, as Foxglove topics (``service.export``); egocentric masks
+        on at most ``max_mask_frames`` evenly spaced frames."""
+        snap = self._ready_snapshot(tour_id)
+        state, g = snap.state, snap.state.geom
+        answers = [
+            AnswerProducts(q, self.batcher.answer(state, q) >= self.settings.answer_threshold)
+            for q in self.store.questions(tour_id)
+        ]
+        every = max(1, math.ceil(snap.frames / max_mask_frames))
+        if answers:
+            for p in self.store.parts(tour_id):
+                if p.first_frame >= snap.frames:
+                    break
+                for f in self.store.iter_part_frames(tour_id, p.part):
+                    if f.index >= snap.frames:
+                        break
+                    if f.index % every:
+                        continue
+                    for a in answers:
+                        m = self.engine.egocentric(a.topdown, f, g)
+                        if m.any():
+                            a.frames.append((f.stamp_ns, m))
+        stamps = self.store.frame_stamps(tour_id, list(range(snap.frames)))
+        products = TourProducts(
+            geom=g, classes=self.engine.semantic_map(state),
+            observed=state.observed_map().numpy(),
+            path_stamps_ns=[stamps[i] for i in sorted(stamps)],
+            path_xyz=self.store.camera_path(tour_id)[: snap.frames], answers=answers,
+        )  # fmt: skip
+        write_export([self.store.part_path(tour_id, p.part) for p in self.store.parts(tour_id)],
+                     products, out)  # fmt: skip
 
     # -- questions ------------------------------------------------------------------------
     def ask(self, tour_id: str, req: AskRequest) -> AskResponse:
@@ -158,6 +218,7 @@ class ServiceContext:
         state, geom = snap.state, snap.state.geom
         probs = self.batcher.answer(state, req.question)  # (rows, cols)
         mask = probs >= s.answer_threshold
+        self.store.record_question(tour_id, req.question)
         found = regions(mask, geom, s.min_instance_cells, s.max_instances)
         seen = [self.engine.seen_frames(state, r.cells) for r in found]
         stamps = self.store.frame_stamps(

@@ -24,11 +24,13 @@ from storage.exceptions import (
 )
 
 __all__ = [
+    "BadHeader",
     "BodyTimeout",
     "FrameOutOfRange",
     "MemoryEmpty",
     "ServiceError",
     "UnsupportedMediaType",
+    "UploadConflict",
     "install_error_handlers",
 ]
 
@@ -60,6 +62,21 @@ class UnsupportedMediaType(ServiceError):
         super().__init__(f"Content-Type {got!r} not accepted here; send one of {list(allowed)}")
 
 
+class UploadConflict(ServiceError):
+    """A chunk that does not continue a resumable upload; ``offset`` is where to go on."""
+
+    def __init__(self, message: str, offset: int) -> None:
+        super().__init__(message)
+        self.offset = offset
+        self.detail = {"offset": offset} if offset >= 0 else None
+        self.headers = {"Upload-Offset": str(offset)} if offset >= 0 else {}
+
+
+class BadHeader(ServiceError):
+    def __init__(self, name: str, got: str | None, want: str) -> None:
+        super().__init__(f"header {name} must be {want}, got {got!r}")
+
+
 class BodyTimeout(ServiceError):
     def __init__(self, idle_s: float, received: int) -> None:
         super().__init__(f"no body data for {idle_s:g} s after {received} bytes; gave up")
@@ -69,6 +86,7 @@ _STATUS: tuple[tuple[type[Exception], int], ...] = (
     (TourNotFound, 404),
     (PartOutOfOrder, 409),
     (PartConflict, 409),
+    (UploadConflict, 409),
     (MemoryEmpty, 409),
     (PartTooLarge, 413),
     (UnsupportedMediaType, 415),
@@ -77,17 +95,23 @@ _STATUS: tuple[tuple[type[Exception], int], ...] = (
     (QuestionError, 422),
     (FrameOutOfRange, 422),
     (ClientDisconnect, 400),
+    (BadHeader, 400),
 )
 
 
-def _body(name: str, message: str, status: int, detail: object = None) -> JSONResponse:
-    return JSONResponse({"error": name, "message": message, "detail": detail}, status_code=status)
+def _body(
+    name: str, message: str, status: int, detail: object = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:  # fmt: skip
+    return JSONResponse({"error": name, "message": message, "detail": detail}, status_code=status,
+                        headers=headers)  # fmt: skip
 
 
 def install_error_handlers(app: FastAPI) -> None:
     async def known(request: Request, exc: Exception) -> JSONResponse:
         status = next(s for cls, s in _STATUS if isinstance(exc, cls))
-        return _body(type(exc).__name__, str(exc), status)
+        return _body(type(exc).__name__, str(exc), status, getattr(exc, "detail", None),
+                     getattr(exc, "headers", None))  # fmt: skip
 
     async def validation(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)

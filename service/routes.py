@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.responses import FileResponse
 from pydantic import ValidationError
+from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
 from service._upload import MCAP_TYPES, media_type, receive_bytes, receive_to_file, require_mcap
@@ -22,7 +23,10 @@ from service.schemas import (
     TourCreate,
     TourOut,
     TourPage,
+    UploadStatus,
 )
+from service.uploads import receive_chunk, upload_state
+from storage._durable import temp_path
 from storage.tours import TOUR_ID_PATTERN
 
 __all__ = ["router"]
@@ -161,8 +165,100 @@ def ask(ctx: Ctx, tour_id: TourId, body: AskRequest) -> AskResponse:
     "/tours/{tour_id}/map.png", summary="predicted top-down semantic map with a legend",
     response_class=Response, responses={200: {"content": {"image/png": {}}}, **_errors(404, 409)},
 )  # fmt: skip
-def map_png(ctx: Ctx, tour_id: TourId) -> Response:
-    return Response(ctx.map_png(tour_id), media_type="image/png")
+def map_png(
+    ctx: Ctx, tour_id: TourId,
+    legend: Annotated[bool, Query(description="the legend on the right")] = True,
+    path: Annotated[bool, Query(description="the camera path (start green, end red)")] = False,
+) -> Response:  # fmt: skip
+    return Response(ctx.map_png(tour_id, legend, path), media_type="image/png")
+
+
+@router.get(
+    "/tours/{tour_id}/trajectory.png", summary="the camera path on the predicted map",
+    description="For checking poses at a glance: a path through walls or off the observed "
+    "floor means the poses or their convention are wrong.",
+    response_class=Response, responses={200: {"content": {"image/png": {}}}, **_errors(404, 409)},
+)  # fmt: skip
+def trajectory_png(ctx: Ctx, tour_id: TourId) -> Response:
+    return Response(ctx.map_png(tour_id, legend=False, path=True), media_type="image/png")
+
+
+@router.get(
+    "/tours/{tour_id}/frames/{index}.jpg", summary="the colour image of one stored frame",
+    response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, **_errors(404, 422)},
+)  # fmt: skip
+def frame_jpg(ctx: Ctx, tour_id: TourId, index: Annotated[int, Path(ge=0)]) -> Response:
+    return Response(ctx.frame_jpeg(tour_id, index), media_type="image/jpeg")
+
+
+@router.get(
+    "/tours/{tour_id}/export.mcap", summary="the recording plus what emqa made of it",
+    description="The stored recording with the predicted semantic map and observed cells "
+    "(foxglove.Grid), the camera path (foxglove.PosesInFrame) and, for every question asked "
+    "of the tour, its top-down answer (foxglove.Grid) and per-frame masks (foxglove.RawImage). "
+    "Opens in Foxglove; docs/foxglove.md lists the topics.",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}, **_errors(404, 409)},
+)  # fmt: skip
+def export_mcap(ctx: Ctx, tour_id: TourId) -> FileResponse:
+    target = ctx.store.tour_dir(tour_id) / "export.mcap"
+    tmp = temp_path(target)
+    try:
+        with open(tmp, "wb") as f:
+            ctx.export(tour_id, f)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return FileResponse(tmp, media_type="application/octet-stream",
+                        filename=f"{tour_id}-emqa.mcap",
+                        background=BackgroundTask(tmp.unlink, missing_ok=True))  # fmt: skip
+
+
+Part = Annotated[int, Path(ge=1, le=999_999, description="part number, from 1")]
+
+
+@router.get(
+    "/tours/{tour_id}/uploads/{part}", response_model=UploadStatus,
+    summary="where a resumable upload of a part stands", responses=_errors(404, 422),
+)  # fmt: skip
+def get_upload(ctx: Ctx, tour_id: TourId, part: Part) -> UploadStatus:
+    ctx.store.get(tour_id)
+    stored = ctx.store.stored_part(tour_id, part)
+    if stored is not None:
+        return UploadStatus(part=part, offset=stored.bytes, length=stored.bytes, complete=True)
+    st = upload_state(ctx.store.tour_dir(tour_id), part)
+    return UploadStatus(part=part, offset=st.offset, length=st.length, complete=False)
+
+
+@router.patch(
+    "/tours/{tour_id}/uploads/{part}", response_model=UploadStatus,
+    summary="send the next byte range of a part (resumable upload)",
+    description="Headers `Upload-Length` (the part's size, the same on every chunk) and "
+    "`Upload-Offset` (where this chunk starts: what the server holds). Each chunk is durable "
+    "when answered. The chunk that completes the part stores it as `POST /tours/{id}/frames` "
+    "would (201, with `ack`); a bad file is refused then (422) and its upload removed. A wrong "
+    "offset answers 409 with the server's offset in `detail` and in `Upload-Offset`.",
+    openapi_extra={"requestBody": _MCAP_BODY},
+    responses={201: {"model": UploadStatus, "description": "the part is complete and stored"},
+               **_errors(404, 408, 409, 413, 415, 422)},
+)  # fmt: skip
+async def patch_upload(
+    ctx: Ctx, request: Request, response: Response, tour_id: TourId, part: Part
+) -> UploadStatus:
+    kind = media_type(request)
+    if kind not in (*MCAP_TYPES, "application/offset+octet-stream"):
+        raise UnsupportedMediaType(kind, (*MCAP_TYPES, "application/offset+octet-stream"))
+    await run_in_threadpool(ctx.store.check_next, tour_id, part)
+    s = ctx.settings
+    d = ctx.store.tour_dir(tour_id)
+    async with ctx.upload_lock(tour_id, part):
+        st = await receive_chunk(request, d, part, s.max_part_bytes, s.body_idle_timeout_s)
+        response.headers["Upload-Offset"] = str(st.offset)
+        if st.offset < (st.length or 0) or st.path is None:
+            return UploadStatus(part=part, offset=st.offset, length=st.length, complete=False)
+        ack = await run_in_threadpool(ctx.append_part, tour_id, part, st.path)
+    response.status_code = 201
+    return UploadStatus(part=part, offset=st.offset, length=st.length, complete=True, ack=ack)
 
 
 @router.get(

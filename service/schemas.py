@@ -26,6 +26,7 @@ __all__ = [
     "TourCreate",
     "TourOut",
     "TourPage",
+    "UploadStatus",
 ]
 
 
@@ -82,6 +83,14 @@ class PartAck(_Strict):
     sha256: str
     created: bool = Field(description="false when this part was already stored (no change)")
     tour: TourOut
+
+
+class UploadStatus(_Strict):
+    part: int
+    offset: int = Field(description="bytes the server holds: where the next chunk starts")
+    length: int | None = Field(description="the part's declared size; null before any chunk")
+    complete: bool = Field(description="the part is stored")
+    ack: PartAck | None = Field(default=None, description="the stored part, on completion")
 
 
 class AskRequest(_Strict):

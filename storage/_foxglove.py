@@ -28,7 +28,7 @@ from storage.topics import (
     SCHEMA_RAW_IMAGE,
 )
 
-__all__ = ["MessageDecodeError", "decode", "encode", "schema_record"]
+__all__ = ["MessageDecodeError", "decode", "encode", "file_descriptor_set", "schema_record"]
 
 _PROTO_CLASSES: dict[str, Any] = {
     SCHEMA_COMPRESSED_IMAGE: CompressedImage,
@@ -46,7 +46,7 @@ class MessageDecodeError(ValueError):
 # schemas
 
 
-def _file_descriptor_set(message_class: Any) -> bytes:
+def file_descriptor_set(message_class: Any) -> bytes:
     fds = FileDescriptorSet()
     seen: set[str] = set()
 
@@ -144,7 +144,7 @@ def schema_record(name: str, json_encoding: bool) -> tuple[str, bytes]:
             "properties": _JSON_SCHEMAS[name],
         }
         return "jsonschema", json.dumps(schema, indent=1).encode()
-    return "protobuf", _file_descriptor_set(_PROTO_CLASSES[name])
+    return "protobuf", file_descriptor_set(_PROTO_CLASSES[name])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -131,8 +131,9 @@ class MapGeometry:
         return asdict(self)
 
     @classmethod
-    def covering(cls, xmin: float, ymin: float, xmax: float, ymax: float,
-                 cell_m: float = CELL_M) -> MapGeometry:
+    def covering(
+        cls, xmin: float, ymin: float, xmax: float, ymax: float, cell_m: float = CELL_M
+    ) -> MapGeometry:
         """The smallest grid of ``cell_m`` cells covering a world rectangle."""
         cols = int(math.ceil((xmax - xmin) / cell_m))
         rows = int(math.ceil((ymax - ymin) / cell_m))

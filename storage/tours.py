@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
+import numpy as np
+
 from storage._durable import commit, fsync_dir
 from storage.exceptions import InvalidTour, PartConflict, PartOutOfOrder, TourNotFound
 from storage.tourfile import TourFrame, read_frames
@@ -71,7 +73,14 @@ CREATE TABLE IF NOT EXISTS frames (
     tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
     idx INTEGER NOT NULL,
     stamp_ns INTEGER NOT NULL,
+    x REAL, y REAL, z REAL,
     PRIMARY KEY (tour_id, idx)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS questions (
+    tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
+    question TEXT NOT NULL,
+    asked_ns INTEGER NOT NULL,
+    PRIMARY KEY (tour_id, question)
 ) WITHOUT ROWID;
 """
 
@@ -118,9 +127,11 @@ class PartRecord:
 
 @dataclass(frozen=True)
 class PartScan:
-    """What validating a part found: the stamps of its frames, in order."""
+    """What validating a part found: the stamps of its frames and their camera positions
+    (world x, y, z in metres), in order."""
 
     stamps_ns: list[int]
+    positions: list[tuple[float, float, float]] | None = None
 
 
 def sha256_file(path: Path) -> str:
@@ -135,13 +146,15 @@ def scan_part(path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 
     """Read every frame of a part strictly (CRCs checked, any unusable frame refused, images
     decoded); InvalidTour names the first problem."""
     stamps: list[int] = []
+    positions: list[tuple[float, float, float]] = []
     for frame in read_frames(
         path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s
     ):
         if stamps and frame.stamp_ns <= stamps[-1]:
             raise InvalidTour(f"two colour frames at {frame.stamp_ns} ns; stamps must increase")
         stamps.append(frame.stamp_ns)
-    return PartScan(stamps)
+        positions.append(tuple(float(v) for v in frame.c2w[:3, 3]))
+    return PartScan(stamps, positions)
 
 
 def _record(row: sqlite3.Row) -> TourRecord:
@@ -173,6 +186,10 @@ class TourStore:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_SCHEMA)
+        cols = {r["name"] for r in self._db.execute("PRAGMA table_info(frames)")}
+        for c in ("x", "y", "z"):  # an index made before camera positions were kept
+            if c not in cols:
+                self._db.execute(f"ALTER TABLE frames ADD COLUMN {c} REAL")
         self._lock = threading.RLock()
         self._append_locks: dict[str, threading.Lock] = {}
 
@@ -299,10 +316,13 @@ class TourStore:
                         (tour_id, part, sha, size, new.frames, new.first_frame,
                          new.first_stamp_ns, new.last_stamp_ns),
                     )  # fmt: skip
+                    pos = scan.positions or [(None, None, None)] * len(scan.stamps_ns)
                     db.executemany(
-                        "INSERT INTO frames VALUES (?, ?, ?)",
-                        [(tour_id, rec.frames + i, s) for i, s in enumerate(scan.stamps_ns)],
-                    )
+                        "INSERT INTO frames (tour_id, idx, stamp_ns, x, y, z) "
+                        "VALUES (?, ?, ?, ?, ?, ?)",
+                        [(tour_id, rec.frames + i, s, *xyz)
+                         for i, (s, xyz) in enumerate(zip(scan.stamps_ns, pos, strict=True))],
+                    )  # fmt: skip
                     db.execute(
                         "UPDATE tours SET parts = ?, frames = frames + ?, last_stamp_ns = ? "
                         "WHERE id = ?",
@@ -327,6 +347,28 @@ class TourStore:
             (tour_id, *indices),
         )
         return {r["idx"]: r["stamp_ns"] for r in rows}
+
+    def record_question(self, tour_id: str, question: str) -> None:
+        """Remember a question asked of the tour (once per distinct text), for the export."""
+        with self._tx() as db:
+            db.execute("INSERT OR IGNORE INTO questions VALUES (?, ?, ?)",
+                       (tour_id, question, time.time_ns()))  # fmt: skip
+
+    def questions(self, tour_id: str) -> list[str]:
+        """The distinct questions asked of the tour, oldest first."""
+        rows = self._query(
+            "SELECT question FROM questions WHERE tour_id = ? ORDER BY asked_ns, question",
+            (tour_id,),
+        )
+        return [r["question"] for r in rows]
+
+    def camera_path(self, tour_id: str) -> np.ndarray:
+        """(frames, 3) camera positions in the world, in frame order (NaN where unknown)."""
+        self.get(tour_id)
+        rows = self._query("SELECT x, y, z FROM frames WHERE tour_id = ? ORDER BY idx", (tour_id,))
+        nan = float("nan")
+        xyz = [[nan if r[c] is None else r[c] for c in ("x", "y", "z")] for r in rows]
+        return np.array(xyz, np.float64).reshape(-1, 3)
 
     def read_frames_at(self, tour_id: str, indices: list[int]) -> dict[int, TourFrame]:
         """The stored frames of the given tour-wide indices (reading only the parts holding
