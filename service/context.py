@@ -148,6 +148,17 @@ class ServiceContext:
             raise MemoryEmpty(tour_id, rec.frames)
         return snap
 
+    def complete_snapshot(self, tour_id: str, timeout_s: float = 3600.0):
+        """The memory of every stored frame, built now if it is missing or behind (offline
+        tools; needs `start`)."""
+        rec = self.store.get(tour_id)
+        snap = self.memories.snapshot(tour_id)
+        if snap.frames < rec.frames:
+            self.memories.schedule(tour_id)
+            self.memories.wait_idle(tour_id, timeout_s)
+            snap = self.memories.snapshot(tour_id)
+        return snap
+
     def map_png(self, tour_id: str, legend: bool = True, path: bool = False) -> bytes:
         """The predicted semantic map; ``path``: with the camera path (start green, end red)."""
         snap = self._ready_snapshot(tour_id)

@@ -127,3 +127,22 @@ def test_the_page_is_served_and_knows_the_categories(client) -> None:
     assert client.get("/static/style.css").status_code == 200
     assert client.get("/static/../settings.py").status_code == 404
     assert (STATIC / "index.html").exists()
+
+
+def test_the_cli_export_writes_the_same_topics(client, tour, settings, tmp_path: Path) -> None:
+    from service.cli import main
+
+    tid = create_with_parts(client, tour.parts)
+    wait_ready(client, tid)
+    client.post(f"/tours/{tid}/ask", json={"question": QUESTIONS[0]})
+    out = tmp_path / "cli.mcap"
+    args = ["export", "--data-dir", str(settings.data_dir), "--tour", tid, "--out", str(out),
+            "--weights-dir", str(settings.weights_dir), "--question", QUESTIONS[1]]  # fmt: skip
+    assert main(args) == 0
+    with open(out, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {"/emqa/semantic_map", "/emqa/answers/0/topdown", "/emqa/answers/1/topdown"} <= topics
+    assert main([*args[:4], "fedcba9876543210", *args[5:]]) == 2  # unknown tour
+    assert main([*args[:-1], "where did you see the spaceship?"]) == 2
+    assert main(["export", "--data-dir", str(tmp_path / "nothing"), "--tour", tid,
+                 "--out", str(out)]) == 2  # fmt: skip

@@ -82,7 +82,7 @@ def test_upload_ask_and_see_the_answer_in_the_browser(tmp_path: Path) -> None:
         assert painted == cells
         ov = page.locator("#overlay").bounding_box()
         assert ov is not None and ov["width"] > 50
-        page.screenshot(path=shots / "web-3-answer.png", full_page=True)
+        page.screenshot(path=shots / "web-3-answer.png", full_page=True)  # map, table, thumbnails
         page.click("#thumbs figure >> nth=0")
         page.wait_for_selector("#lightbox:not([hidden])")
         page.screenshot(path=shots / "web-4-frame.png")
