@@ -16,8 +16,10 @@ from storage.tourfile import read_ground_truth
 from tests.service.test_e2e import serve
 
 CHROMIUM = Path("/usr/bin/chromium")
-FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+FLAGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
 
 
 def _need_browser():
@@ -42,7 +44,8 @@ def test_upload_ask_and_see_the_answer_in_the_browser(tmp_path: Path) -> None:
     write_tour(7, tour, "test", WorldConfig(), max_frames=150)
     gt = read_ground_truth(tour)
     assert gt is not None and gt.questions
-    with serve(tmp_path / "data", DEFAULT_WEIGHTS_DIR, threshold=0.5) as api, sync_playwright() as p:
+    server = serve(tmp_path / "data", DEFAULT_WEIGHTS_DIR, threshold=0.5)
+    with server as api, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS, headless=True)
         page = browser.new_page(viewport={"width": 1280, "height": 900})
         errors: list[str] = []
