@@ -143,10 +143,10 @@ def _egobuffer_answers(net: EgoBuffer, feats: torch.Tensor, q: torch.Tensor) -> 
 def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.Tensor, ...]:
     """`Pipeline.update_memory` for one encoder batch, keeping the encoder's outputs:
     (seg_logits (B, K, H, W), feats (B, feat_dim, h, w))."""
-    logits, feats = pipe.encoder(frames.rgb, frames.depth_m)
+    logits, feats = pipe.segment_and_encode(frames.rgb, frames.depth_m)
     pipe._grow_for(state, feats, frames)
     proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom)
-    state.record(proj, pipe.memory_model.update(state.features, proj))
+    state.record(proj, pipe.memory_model.update(state.features, proj, pipe.cfg.memory_quant))
     return logits, feats
 
 

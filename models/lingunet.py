@@ -30,13 +30,21 @@ __all__ = ["LingUNet", "LingUNetConfig"]
 class LingUNetConfig:
     """in_channels: memory channels (+ 20 temporal for "Ours+temporal"); q_dim: question
     embedding size; width: channels of every level; head_dim: features before the 1x1 logit
-    (the paper: 128); prior: initial answer probability (positive-cell fraction)."""
+    (the paper: 128); prior: initial answer probability (positive-cell fraction); out_stride:
+    1 decodes back to full resolution (the paper), 2 stops at half resolution and upsamples the
+    logits bilinearly (the full-resolution transposed conv and head are most of a question's
+    cost; answers are objects tens of cells wide)."""
 
     in_channels: int = 64 + 20
     q_dim: int = 64
     width: int = 32
     head_dim: int = 32
     prior: float = 0.01
+    out_stride: int = 1
+
+    def __post_init__(self) -> None:
+        if self.out_stride not in (1, 2):
+            raise ValueError(f"out_stride must be 1 or 2, not {self.out_stride}")
 
 
 class LingUNet(nn.Module, Checkpointable):
@@ -58,11 +66,12 @@ class LingUNet(nn.Module, Checkpointable):
         )
         self.text_kernels = nn.ModuleList(nn.Linear(cfg.q_dim, c * c) for _ in range(self.levels))
         # Decoder: deepest skip up, then [up, skip] concatenated; last one to full resolution.
+        n_dec = self.levels if cfg.out_stride == 1 else self.levels - 1
         self.dec = nn.ModuleList(
-            nn.ConvTranspose2d(c if i == 0 else 2 * c, c, 3, 2, 1) for i in range(self.levels)
+            nn.ConvTranspose2d(c if i == 0 else 2 * c, c, 3, 2, 1) for i in range(n_dec)
         )
         self.head = nn.Sequential(
-            nn.Conv2d(c, cfg.head_dim, 1),
+            nn.Conv2d(c if cfg.out_stride == 1 else 2 * c, cfg.head_dim, 1),
             nn.LeakyReLU(0.1, inplace=True),
             nn.Conv2d(cfg.head_dim, 1, 1),
         )
@@ -92,11 +101,15 @@ class LingUNet(nn.Module, Checkpointable):
                 skips.append(torch.einsum("qoc,qchw->qohw", k, feat))  # (Q, c, h, w)
         sizes = [*(s.shape[-2:] for s in skips[-2::-1]), torch.Size(size)]  # decoder outputs
         x = skips[-1]  # (Q, c, H/8, W/8)
-        for i, (dec, out_size) in enumerate(zip(self.dec, sizes, strict=True)):
-            x = F.leaky_relu(dec(x, output_size=out_size), 0.1)  # (Q, c, 2x the size, rounded)
+        for i, dec in enumerate(self.dec):
+            x = F.leaky_relu(dec(x, output_size=sizes[i]), 0.1)  # (Q, c, 2x the size, rounded)
             if i < self.levels - 1:
                 x = torch.cat([x, skips[-2 - i]], dim=1)  # (Q, 2c, ...) with the next skip
-        return self.head(x)[:, 0]  # (Q, H, W)
+        logits = self.head(x)  # (Q, 1, H / out_stride, W / out_stride)
+        if self.config.out_stride != 1:
+            logits = F.interpolate(logits.float(), size=tuple(size), mode="bilinear",
+                                   align_corners=False)  # fmt: skip
+        return logits[:, 0]  # (Q, H, W)
 
     def forward(self, memory: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """memory: (B, in_channels, H, W), q: (B, q_dim) -> logits (B, H, W); a question a map."""

@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors.torch import load_file, safe_open, save_file
 from torch import nn
@@ -64,6 +65,8 @@ class SceneMemory:
     features: torch.Tensor
     observed: torch.Tensor
     temporal: TemporalState
+    # what the heads derive from this memory, keyed by its version (`Pipeline.answer_many`)
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def create(
@@ -133,39 +136,79 @@ class SceneMemory:
         g = self.geom
         return self.features.reshape(1, g.rows, g.cols, -1).permute(0, 3, 1, 2)  # (1, C, R, Cc)
 
-    def temporal_map(self, n_segments: int = N_SEGMENTS) -> torch.Tensor:
-        """(1, n_segments, rows, cols) float multi-hot of the segments each cell was seen in."""
+    def temporal_map(
+        self, n_segments: int = N_SEGMENTS, box: tuple[int, int, int, int] | None = None
+    ) -> torch.Tensor:
+        """(1, n_segments, rows, cols) float multi-hot of the segments each cell was seen in;
+        ``box = (r0, r1, c0, c1)``: only those rows and columns."""
         g = self.geom
-        seg = self.temporal.segments(n_segments).to(self.features.dtype)  # (R*Cc, S)
-        return seg.reshape(1, g.rows, g.cols, n_segments).permute(0, 3, 1, 2)  # (1, S, R, Cc)
+        r0, r1, c0, c1 = box or (0, g.rows, 0, g.cols)
+        t = self.temporal
+        if box is not None:
+            bits = t.bits.reshape(g.rows, g.cols, -1)[r0:r1, c0:c1].reshape(
+                (r1 - r0) * (c1 - c0), -1
+            )
+            t = TemporalState(bits.contiguous(), t.shift, t.n_frames)
+        seg = t.segments(n_segments).to(self.features.dtype)  # (cells, S)
+        return seg.reshape(1, r1 - r0, c1 - c0, n_segments).permute(0, 3, 1, 2)  # (1, S, R, Cc)
 
     def observed_map(self) -> torch.Tensor:
         """(rows, cols) bool."""
         return self.observed.reshape(self.geom.rows, self.geom.cols)  # (R, Cc)
 
-    def save(self, path: str | Path) -> None:
-        """Write to safetensors; `load` gives back bit-identical tensors."""
+    def save(self, path: str | Path, quant: int = 0) -> None:
+        """Write to safetensors; `load` gives back bit-identical tensors. Only observed cells
+        are stored (the others are zero by construction); ``quant`` (the `update` grid, at most
+        127) stores the features as int8 multiples of 1 / quant: 1 byte a channel, exact for a
+        memory built with that grid (checked: anything off the grid is refused)."""
+        obs = self.observed.cpu()
+        feats = self.features.detach().cpu()[obs]  # (n_obs, C)
         tensors = {
-            "features": self.features.detach().contiguous().cpu(),
-            "observed": self.observed.contiguous().cpu(),
-            "temporal_bits": self.temporal.bits.contiguous().cpu(),
+            "observed_packed": torch.from_numpy(np.packbits(obs.numpy(), bitorder="little")),
+            "temporal_bits": self.temporal.bits.cpu()[obs].contiguous(),
         }
         meta = {
+            "format": "sparse-2",
             "geom": json.dumps(self.geom.to_dict()),
             "temporal_shift": str(self.temporal.shift),
             "n_frames": str(self.temporal.n_frames),
+            "mem_dim": str(self.features.shape[1]),
+            "quant": str(quant),
         }
+        if quant:
+            if not 0 < quant <= 127:
+                raise ValueError(f"quant must be in 1..127 for int8, not {quant}")
+            q = torch.round(feats * quant)
+            if not torch.equal(q / quant, feats):
+                raise ValueError(
+                    f"memory features are not on the 1/{quant} grid; save with quant=0"
+                )
+            tensors["features_q"] = q.to(torch.int8).contiguous()
+        else:
+            tensors["features"] = feats.contiguous()
         save_file(tensors, str(path), metadata=meta)
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "cpu") -> SceneMemory:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-        t = load_file(str(path), device=str(device))
-        temporal = TemporalState(
-            t["temporal_bits"], int(meta["temporal_shift"]), int(meta["n_frames"])
-        )
-        return cls(MapGeometry(**json.loads(meta["geom"])), t["features"], t["observed"], temporal)
+        t = load_file(str(path))
+        geom = MapGeometry(**json.loads(meta["geom"]))
+        shift, n_frames = int(meta["temporal_shift"]), int(meta["n_frames"])
+        if meta.get("format") != "sparse-2":  # the first format: dense tensors
+            temporal = TemporalState(t["temporal_bits"].to(device), shift, n_frames)
+            return cls(geom, t["features"].to(device), t["observed"].to(device), temporal)
+        n = geom.rows * geom.cols
+        obs = np.unpackbits(t["observed_packed"].numpy(), count=n, bitorder="little")
+        observed = torch.from_numpy(obs.astype(bool))
+        quant = int(meta["quant"])
+        feats = t["features_q"].float() / quant if quant else t["features"]
+        features = torch.zeros(n, int(meta["mem_dim"]))
+        features[observed] = feats
+        bits = torch.zeros(n, t["temporal_bits"].shape[1], dtype=torch.uint8)
+        bits[observed] = t["temporal_bits"]
+        temporal = TemporalState(bits.to(device), shift, n_frames)
+        return cls(geom, features.to(device), observed.to(device), temporal)
 
 
 @dataclass(frozen=True)
@@ -206,10 +249,12 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         layers.append(nn.Conv2d(cin, cfg.num_classes, 1))
         self.decoder = nn.Sequential(*layers)
 
-    def update(self, features: torch.Tensor, proj: Projection) -> torch.Tensor:
+    def update(self, features: torch.Tensor, proj: Projection, quant: int = 0) -> torch.Tensor:
         """Run the GRU on each frame's observed cells in frame order.
 
-        features: (n_cells, mem_dim) memory; proj: a `Projection` of ``feat_dim`` features.
+        features: (n_cells, mem_dim) memory; proj: a `Projection` of ``feat_dim`` features;
+        quant: > 0 snaps each new state to multiples of 1 / quant (GRU states lie in (-1, 1),
+        so 127 is exactly int8: `SceneMemory.save` then stores 1 byte a channel, losslessly).
         Returns the new (n_cells, mem_dim) memory; unobserved cells unchanged. Out of place
         (differentiable) when grad is enabled, in place otherwise.
         """
@@ -222,6 +267,8 @@ class SceneMemoryModel(nn.Module, Checkpointable):
                 continue
             cells = proj.cell[lo:hi]
             h = self.gru(x_all[lo:hi], features[cells])  # (n, mem_dim)
+            if quant:
+                h = torch.round(h * quant) / quant
             if inplace:
                 features.index_copy_(0, cells, h)
             else:

@@ -37,6 +37,11 @@ from storage.conventions import CELL_M, Intrinsics, MapGeometry
 
 __all__ = ["Frames", "OutputSpace", "Pipeline", "PipelineConfig", "egocentric_lookup"]
 
+# The fast answer path works on the observed cells' bounding box grown by this margin (beyond
+# the LingUNet's reach into unobserved, all-zero memory), its corner on the 2**levels lattice so
+# the strided convs see the same grid as on the whole map.
+ANSWER_MARGIN_CELLS = 32
+
 CHECKPOINT_FILES = {
     "encoder": "encoder.safetensors",
     "memory_model": "memory.safetensors",
@@ -64,6 +69,7 @@ class PipelineConfig:
     grow_block_cells: int = GROW_BLOCK_CELLS
     cell_m: float = CELL_M
     encode_batch: int = 8
+    memory_quant: int = 127  # GRU states on the int8 grid: 1 byte a channel on disk, exactly
 
 
 @dataclass(frozen=True)
@@ -140,6 +146,22 @@ class Pipeline:
         self.memory_model = memory_model.eval()
         self.lingunet = lingunet.eval()
         self.question_encoder = question_encoder.eval()
+        self.fast = True
+        self.set_fast(True)
+
+    def set_fast(self, fast: bool) -> Pipeline:
+        """The fast path (default): bf16 autocast and channels_last for the encoder and the
+        LingUNet, the LingUNet's question-independent encoder cached per memory version, and
+        only the observed part of the map decoded. ``False``: the plain reference path (fp32,
+        the whole map through the LingUNet for each call), for `emqa bench` and comparisons."""
+        self.fast = fast
+        fmt = torch.channels_last if fast else torch.contiguous_format
+        self.encoder.to(memory_format=fmt)
+        self.lingunet.to(memory_format=fmt)
+        return self
+
+    def _autocast(self) -> torch.autocast:
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.fast)
 
     # -- building -------------------------------------------------------------------------
     @classmethod
@@ -190,7 +212,20 @@ class Pipeline:
 
     def encode(self, rgb: torch.Tensor, depth_m: torch.Tensor) -> torch.Tensor:
         """rgb (B, 3, H, W) in [0, 1], depth_m (B, 1, H, W) -> feats (B, feat_dim, h, w)."""
-        return self.encoder(rgb, depth_m)[1]
+        return self.segment_and_encode(rgb, depth_m)[1]
+
+    def segment_and_encode(
+        self, rgb: torch.Tensor, depth_m: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder's (seg_logits (B, 13, H, W), feats (B, feat_dim, h, w)), float32,
+        on the fast or the reference path."""
+        if not self.fast:
+            return self.encoder(rgb, depth_m)
+        cl = torch.channels_last
+        with self._autocast():
+            logits, feats = self.encoder(rgb.contiguous(memory_format=cl),
+                                         depth_m.contiguous(memory_format=cl))  # fmt: skip
+        return logits.float().contiguous(), feats.float().contiguous()
 
     def project(
         self, feats: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor,
@@ -218,24 +253,66 @@ class Pipeline:
             feats = self.encode(part.rgb, part.depth_m)  # (b, feat_dim, h, w)
             self._grow_for(state, feats, part)
             proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom)
-            state.record(proj, self.memory_model.update(state.features, proj))
+            new = self.memory_model.update(state.features, proj, self.cfg.memory_quant)
+            state.record(proj, new)
         return state
 
-    def memory_input(self, state: SceneMemory) -> torch.Tensor:
-        """(1, mem_dim [+ n_segments], rows, cols): the LingUNet's input."""
+    def memory_input(
+        self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
+    ) -> torch.Tensor:
+        """(1, mem_dim [+ n_segments], rows, cols): the LingUNet's input (``box = (r0, r1,
+        c0, c1)``: those rows and columns only)."""
         if state.geom.rows == 0 or state.geom.cols == 0:
             raise ValueError("the memory is empty: no frame has been added")
         x = state.feature_map()
+        if box is not None:
+            x = x[..., box[0] : box[1], box[2] : box[3]]
         if self.cfg.use_temporal:
-            x = torch.cat([x, state.temporal_map(self.cfg.n_segments)], dim=1)
+            x = torch.cat([x, state.temporal_map(self.cfg.n_segments, box)], dim=1)
         return x
+
+    def _answer_encoding(self, state: SceneMemory):
+        """(box, LingUNet encoder levels, observed crop) for this version of the memory,
+        computed once and kept in ``state.cache``; None when nothing was observed."""
+        key = (state.temporal.n_frames, state.geom, self.fast)
+        hit = state.cache.get("answer")
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        g = state.geom
+        obs = state.observed_map()
+        rows, cols = torch.nonzero(obs.any(1))[:, 0], torch.nonzero(obs.any(0))[:, 0]
+        if rows.numel() == 0:
+            return None
+        a, m = 2**self.lingunet.levels, ANSWER_MARGIN_CELLS
+        box = (max(0, (int(rows[0]) - m) // a * a), min(g.rows, int(rows[-1]) + 1 + m),
+               max(0, (int(cols[0]) - m) // a * a), min(g.cols, int(cols[-1]) + 1 + m))  # fmt: skip
+        x = self.memory_input(state, box).contiguous(memory_format=torch.channels_last)
+        with self._autocast():
+            enc = self.lingunet.encode(x)
+        value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float())
+        state.cache["answer"] = (key, value)
+        return value
 
     @torch.no_grad()
     def answer_many(self, state: SceneMemory, questions: list[str]) -> torch.Tensor:
-        """(Q, rows, cols) answer probabilities, one memory encoding for all the questions."""
+        """(Q, rows, cols) float32 answer probabilities, one memory encoding for all the
+        questions (zero on never-observed cells)."""
         q = self.question_encoder.encode_texts(questions)  # (Q, q_dim)
-        probs = torch.sigmoid(self.lingunet.answer_batch(self.memory_input(state), q))
-        return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)
+        if not self.fast:  # the reference: the whole map, fp32, nothing kept
+            probs = torch.sigmoid(self.lingunet.answer_batch(self.memory_input(state), q))
+            return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)
+        g = state.geom
+        if g.rows == 0 or g.cols == 0:
+            raise ValueError("the memory is empty: no frame has been added")
+        out = torch.zeros(len(questions), g.rows, g.cols)
+        prep = self._answer_encoding(state)
+        if prep is None:
+            return out
+        (r0, r1, c0, c1), enc, obs = prep
+        with self._autocast():
+            logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0))
+        out[:, r0:r1, c0:c1] = torch.sigmoid(logits.float()) * obs
+        return out
 
     def answer(
         self,

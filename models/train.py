@@ -373,20 +373,14 @@ def _qa_samples(house: HouseData, encoder, model, rng, count: int, pcfg: Pipelin
 def _qa_heads(
     mem_dim: int, n_seg: int, prior: float
 ) -> dict[str, tuple[torch.nn.Module, QuestionEncoder]]:
-    width = 32
+    def lingunet(in_channels: int) -> LingUNet:
+        # logits at half resolution, upsampled: a quarter of the decoder's cost (docs/models.md)
+        return LingUNet(LingUNetConfig(in_channels=in_channels, width=32, head_dim=32,
+                                       prior=prior, out_stride=2))  # fmt: skip
+
     return {
-        "ours+temporal": (
-            LingUNet(
-                LingUNetConfig(
-                    in_channels=mem_dim + n_seg, width=width, head_dim=width, prior=prior
-                )
-            ),
-            QuestionEncoder(),
-        ),
-        "ours": (
-            LingUNet(LingUNetConfig(in_channels=mem_dim, width=width, head_dim=width, prior=prior)),
-            QuestionEncoder(),
-        ),
+        "ours+temporal": (lingunet(mem_dim + n_seg), QuestionEncoder()),
+        "ours": (lingunet(mem_dim), QuestionEncoder()),
         "langonly": (LangOnly(LangOnlyConfig(n_segments=n_seg, prior=prior)), QuestionEncoder()),
     }
 

@@ -96,9 +96,8 @@ class MemoryEngine:
         return sum(x.numel() * x.element_size()
                    for x in (state.features, state.observed, state.temporal.bits))  # fmt: skip
 
-    @staticmethod
-    def save(state: SceneMemory, path: Path) -> None:
-        state.save(path)
+    def save(self, state: SceneMemory, path: Path) -> None:
+        state.save(path, quant=self.pipeline.cfg.memory_quant)
 
     @staticmethod
     def load(path: Path) -> SceneMemory:

@@ -19,6 +19,27 @@ def test_encoder_shapes_at_each_output_stride(stride: int) -> None:
     assert torch.isfinite(logits).all() and torch.isfinite(feats).all()
 
 
+def test_scaled_input_and_upsampled_features() -> None:
+    """test that input_scale runs the net on resized frames (logits back at frame size) and
+    feat_upsample enlarges the features; forward_scaled is forward without the resizing, and
+    gradients reach every parameter."""
+    cfg = dataclasses.replace(TINY_ENCODER, input_scale=0.5, out_stride=2, feat_upsample=2)
+    enc = RGBDEncoder(cfg).eval()
+    rgb, depth = torch.rand(2, 3, 48, 64), 3 * torch.rand(2, 1, 48, 64)
+    logits, feats = enc(rgb, depth)
+    assert logits.shape == (2, 13, 48, 64) and feats.shape == (2, 8, 24, 32)
+    small = enc.scale_input(rgb, depth)
+    assert small[0].shape[-2:] == (24, 32)
+    slogits, sfeats = enc.forward_scaled(*small)
+    assert slogits.shape == (2, 13, 24, 32) and sfeats.shape == (2, 8, 12, 16)
+    enc.train()
+    logits, feats = enc(rgb, depth)
+    (logits.sum() + feats.sum()).backward()
+    assert_all_grads(enc)
+    with pytest.raises(ValueError, match="input_scale"):
+        EncoderConfig(input_scale=2.0)
+
+
 def test_encoder_gradients_reach_every_parameter() -> None:
     """test that backward of both outputs reaches every parameter with finite values."""
     enc = RGBDEncoder(TINY_ENCODER).train()

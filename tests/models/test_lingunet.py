@@ -39,6 +39,22 @@ def test_lingunet_gradients_and_prior_bias() -> None:
     assert_all_grads(net)
 
 
+def test_half_resolution_decoder() -> None:
+    """test that out_stride 2 gives full-size finite logits, shares the encoder across
+    questions, and trains every parameter."""
+    cfg = LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, prior=0.02, out_stride=2)
+    net = LingUNet(cfg)
+    mem, q = torch.randn(1, 12, 33, 26), torch.randn(3, 16)
+    batch = net.answer_batch(mem, q)
+    assert batch.shape == (3, 33, 26) and torch.isfinite(batch).all()
+    assert torch.allclose(batch[1:2], net(mem, q[1:2]), atol=1e-5)
+    logits = net(torch.randn(2, 12, 20, 20), torch.randn(2, 16))
+    (sigmoid_focal_loss(logits, (torch.rand(2, 20, 20) < 0.1).float())).backward()
+    assert_all_grads(net)
+    with pytest.raises(ValueError, match="out_stride"):
+        LingUNetConfig(out_stride=4)
+
+
 def test_focal_loss_down_weights_easy_cells() -> None:
     """test that focal loss with gamma 2 is below BCE and near zero for confident right answers."""
     logits = torch.tensor([[[4.0, -4.0, 0.5]]])

@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import dataclasses
+
+import pytest
 import torch
 
 from models.losses import masked_cross_entropy
@@ -26,9 +29,12 @@ def test_gru_updates_only_observed_cells_and_is_initialised_small() -> None:
     assert torch.equal(changed, touched)
 
 
-def test_memory_update_and_decoder_gradients_reach_every_parameter() -> None:
-    """test that the masked top-down CE backpropagates to the GRU and every decoder weight."""
-    model = SceneMemoryModel(TINY_MEMORY).train()
+@pytest.mark.parametrize("batch_norm", [True, False])
+def test_memory_update_and_decoder_gradients_reach_every_parameter(batch_norm: bool) -> None:
+    """test that the masked top-down CE backpropagates to the GRU and every decoder weight,
+    with and without batch norm in the decoder."""
+    model = SceneMemoryModel(dataclasses.replace(TINY_MEMORY, batch_norm=batch_norm)).train()
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == batch_norm
     geom = MapGeometry(-1.0, -1.0, 0.05, 40, 40)
     fr = random_frames(3, seed=4)
     feats = torch.randn(3, 8, 12, 16, requires_grad=True)
@@ -60,11 +66,14 @@ def test_whole_tour_in_one_call_equals_frame_by_frame() -> None:
     assert one.n_frames == steps.n_frames == 6
 
 
-def test_saved_memory_reloads_bit_identically_with_identical_answers(tmp_path) -> None:
-    """test that a saved and reloaded memory is bit-identical and answers identically."""
+@pytest.mark.parametrize("quant", [0, 127])
+def test_saved_memory_reloads_bit_identically_with_identical_answers(tmp_path, quant) -> None:
+    """test that a saved and reloaded memory is bit-identical and answers identically, dense
+    fp32 or int8 (the pipeline keeps its states on the int8 grid)."""
     pipe = tiny_pipeline()
+    assert pipe.cfg.memory_quant == 127
     state = pipe.update_memory(pipe.new_state(), random_frames(4, seed=6))
-    state.save(tmp_path / "m.safetensors")
+    state.save(tmp_path / "m.safetensors", quant=quant)
     back = SceneMemory.load(tmp_path / "m.safetensors")
     assert back.geom == state.geom and back.n_frames == state.n_frames
     assert back.temporal.shift == state.temporal.shift
@@ -107,3 +116,18 @@ def test_empty_memory_grows_on_the_block_lattice() -> None:
     assert mem.grow_to_include(-0.3, 0.7, 0.4, 1.9)
     assert mem.geom == MapGeometry(-1.0, 0.0, 0.02, 100, 100)
     assert mem.features.shape == (100 * 100, 4)
+
+
+def test_int8_memory_file_is_small_and_refuses_off_grid_features(tmp_path) -> None:
+    """test that the int8 file holds about a byte a channel per observed cell (plus the time
+    bins), and that a memory off the 1/127 grid is not silently rounded."""
+    pipe = tiny_pipeline()
+    state = pipe.update_memory(pipe.new_state(), random_frames(4, seed=6))
+    path = tmp_path / "m.safetensors"
+    state.save(path, quant=127)
+    n_obs, c = int(state.observed.sum()), state.features.shape[1]
+    per_cell = state.temporal.bits.shape[1] + c
+    assert path.stat().st_size < n_obs * per_cell + state.observed.numel() / 8 + 4096
+    state.features[state.observed.nonzero()[0]] += 1e-3  # off the grid
+    with pytest.raises(ValueError, match="grid"):
+        state.save(path, quant=127)

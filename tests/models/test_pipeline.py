@@ -66,3 +66,27 @@ def test_egocentric_mask_looks_up_each_pixels_cell() -> None:
                        frame=(depth, intr, torch.tensor(c2w)))  # fmt: skip
     assert ego.shape == (12, 16) and ego[0, 0] == 0
     assert np.isfinite(ego.numpy()).all()
+
+
+def test_fast_answers_match_the_reference_path_and_follow_updates() -> None:
+    """test that the fast path (bf16, cached encoder, observed box only) answers as the fp32
+    whole-map reference does, and that its cache is not reused once the memory changed."""
+    pipe = tiny_pipeline()
+    fr = random_frames(4, seed=5)
+    qs = ["where is my couch?", "where did you first see the bed?"]
+    state = pipe.update_memory(pipe.new_state(), fr.slice(0, 2))
+
+    def both() -> tuple[torch.Tensor, torch.Tensor]:
+        fast = pipe.answer_many(state, qs)
+        ref = pipe.set_fast(False).answer_many(state, qs)
+        pipe.set_fast(True)
+        return fast, ref
+
+    fast, ref = both()
+    assert fast.shape == ref.shape == (2, state.geom.rows, state.geom.cols)
+    assert (fast - ref).abs().max() < 0.02 and fast.max() > 0
+    assert torch.equal(pipe.answer_many(state, qs), fast)  # the cached encoding, same answers
+    pipe.update_memory(state, fr.slice(2, 4))
+    fast, ref = both()
+    assert fast.shape == ref.shape == (2, state.geom.rows, state.geom.cols)
+    assert (fast - ref).abs().max() < 0.02
