@@ -97,6 +97,31 @@ def _cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from models.pipeline import Pipeline
+    from service.bench import run_bench, summary_table, to_json, write_plots
+    from service.settings import DEFAULT_WEIGHTS_DIR
+
+    wdir = Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR
+    if not (wdir / "pipeline.json").is_file():
+        sys.stderr.write(f"emqa: error: no weights in {wdir} (pipeline.json); train or pass "
+                         "--weights-dir\n")  # fmt: skip
+        return 2
+
+    def say(msg: str) -> None:
+        sys.stderr.write(f"bench: {msg}\n")
+        sys.stderr.flush()
+
+    result = run_bench(Pipeline.from_dir(wdir), wdir, args.quick, say)
+    if args.plots:
+        for p in write_plots(result, Path(args.plots)):
+            say(f"wrote {p}")
+    print(summary_table(result))
+    if args.json:
+        Path(args.json).write_text(to_json(result) + "\n")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from models.train import STAGES, train
 
@@ -309,7 +334,13 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", default=None, help="also write the result here")
     ev.set_defaults(func=_cmd_eval)
 
-    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
+    bp = sub.add_parser("bench", help="ingest and ask speed, memory size (and: bench sim)")
+    bp.add_argument("--quick", action="store_true", help="a small run, about a minute")
+    bp.add_argument("--json", default=None, help="also write the result here")
+    bp.add_argument("--plots", default=None, help="write the two plots (PNG) to this folder")
+    bp.add_argument("--weights-dir", default=None, help="weights (default: the shipped ones)")
+    bp.set_defaults(func=_cmd_bench)
+    bench = bp.add_subparsers(dest="bench", required=False)
     bsim = bench.add_parser("sim", help="rendering frames/s on furnished, textured houses")
     bsim.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     bsim.add_argument("--frames", type=int, default=300)
@@ -326,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request otherwise
     try:
         return int(args.func(args) or 0)
     except (ValueError, KeyError, FileNotFoundError) as exc:
