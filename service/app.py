@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 
 from service.context import ServiceContext
 from service.errors import install_error_handlers
-from service.routes import router
+from service.routes import open_router, router
 from service.settings import Settings
 
 __all__ = ["VERSION", "create_app"]
@@ -42,6 +42,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.settings = settings
     app.state.ctx = ctx
     install_error_handlers(app)
+    app.include_router(open_router)
     app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 

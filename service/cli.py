@@ -185,9 +185,29 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         random_init_preset=ModelPreset(args.random_init_preset),
         answer_threshold=args.answer_threshold,
         max_part_bytes=args.max_part_mb << 20,
+        keys_file=Path(args.keys_file) if args.keys_file else None,
     )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    return 0
+
+
+def _cmd_keys_add(args: argparse.Namespace) -> int:
+    from service.auth import add_key
+
+    limits: dict[str, float] = {}
+    if args.max_tours is not None:
+        limits["max_tours"] = args.max_tours
+    if args.max_gb is not None:
+        limits["max_bytes"] = int(args.max_gb * (1 << 30))
+    if args.rps is not None:
+        limits["requests_per_s"] = args.rps
+    if args.burst is not None:
+        limits["burst"] = args.burst
+    key = add_key(Path(args.file), args.tenant, **limits)
+    sys.stderr.write(f"tenant {args.tenant!r} added to {args.file}; its key (shown once, "
+                     "only its SHA-256 is stored):\n")  # fmt: skip
+    print(key)
     return 0
 
 
@@ -263,7 +283,24 @@ def _parser() -> argparse.ArgumentParser:
         help="answer probability at which a cell is in the mask",
     )
     serve.add_argument("--max-part-mb", type=int, default=2048, help="largest MCAP part accepted")
+    serve.add_argument(
+        "--keys-file",
+        default=None,
+        help="API keys of the tenants (emqa keys add); none: single-user mode",
+    )
     serve.set_defaults(func=_cmd_serve)
+
+    keys = sub.add_parser("keys", help="API keys of tenants").add_subparsers(
+        dest="keys", required=True
+    )
+    ka = keys.add_parser("add", help="add a tenant with a new key (printed once)")
+    ka.add_argument("--file", required=True, help="the keys file (created if missing)")
+    ka.add_argument("--tenant", required=True, help="tenant name: a-z, 0-9, '-', '_'")
+    ka.add_argument("--max-tours", type=int, default=None)
+    ka.add_argument("--max-gb", type=float, default=None, help="stored parts, GiB")
+    ka.add_argument("--rps", type=float, default=None, help="requests per second")
+    ka.add_argument("--burst", type=int, default=None, help="requests at once")
+    ka.set_defaults(func=_cmd_keys_add)
 
     ex = sub.add_parser("export", help="a tour and what emqa made of it, as MCAP for Foxglove")
     ex.add_argument("--data-dir", default="data", help="the service's data folder")

@@ -9,6 +9,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import threading
 import time
 from pathlib import Path
 from typing import BinaryIO
@@ -18,8 +19,9 @@ import numpy as np
 from models.pipeline import OutputSpace
 from models.question import QuestionType, parse_question
 from service.answers import AnswerBatcher, png_base64, regions
+from service.auth import KeyRing, RateLimiter, Tenant
 from service.engine import MemoryEngine
-from service.errors import FrameOutOfRange, MemoryEmpty
+from service.errors import Busy, FrameOutOfRange, MemoryEmpty, QuotaExceeded
 from service.export import AnswerProducts, TourProducts, merge_parts, write_export
 from service.ingest import MemoryManager
 from service.render import jpeg, semantic_map_png
@@ -59,12 +61,47 @@ class ServiceContext:
         )  # fmt: skip
         self.batcher = AnswerBatcher(self.engine, settings.ask_batch_window_ms / 1000.0)
         self._upload_locks: dict[tuple[str, int], asyncio.Lock] = {}
+        self.keys = KeyRing(settings.keys_file)
+        self.limiter = RateLimiter()
+        self._pending_asks = 0
+        self._asks_lock = threading.Lock()
+
+    # -- tenants --------------------------------------------------------------------------
+    def authenticate(self, authorization: str | None) -> Tenant:
+        """The request's tenant (401 without a valid key), one request off its rate (429)."""
+        tenant = self.keys.authenticate(authorization)
+        self.limiter.take(tenant)
+        return tenant
+
+    def own(self, tenant: Tenant, tour_id: str) -> TourRecord:
+        """The tour if it is the tenant's; 404 as for no tour otherwise."""
+        return self.store.owned(tour_id, tenant.name)
+
+    def create_tour(self, tenant: Tenant, name: str | None) -> TourRecord:
+        tours, _ = self.store.usage(tenant.name)
+        if tours >= tenant.max_tours:
+            raise QuotaExceeded(f"tenant {tenant.name!r} has {tours} tours, its quota; "
+                                "delete some first")  # fmt: skip
+        return self.store.create(name, tenant.name)
+
+    def check_bytes(self, tenant: Tenant, incoming: int) -> None:
+        """QuotaExceeded when ``incoming`` more bytes would pass the tenant's storage quota."""
+        _, used = self.store.usage(tenant.name)
+        if used + incoming > tenant.max_bytes:
+            raise QuotaExceeded(f"tenant {tenant.name!r} stores {used} bytes; {incoming} more "
+                                f"would pass its quota of {tenant.max_bytes}")  # fmt: skip
 
     def upload_lock(self, tour_id: str, part: int) -> asyncio.Lock:
         """One writer at a time per resumable upload (the event loop's thread only)."""
         return self._upload_locks.setdefault((tour_id, part), asyncio.Lock())
 
     def start(self) -> None:
+        if self.keys.single_user:
+            log.warning("single-user mode: no keys file, every request is tenant 'local' "
+                        "(serve --keys-file FILE for API keys)")  # fmt: skip
+        else:
+            log.info("%d tenants with API keys from %s", len(self.keys.tenants),
+                     self.settings.keys_file)  # fmt: skip
         self.memories.start()
 
     def close(self) -> None:
@@ -93,8 +130,8 @@ class ServiceContext:
     def get_tour(self, tour_id: str) -> TourOut:
         return self.tour_out(self.store.get(tour_id))
 
-    def list_tours(self, offset: int, limit: int) -> TourPage:
-        recs, total = self.store.page(offset, limit)
+    def list_tours(self, offset: int, limit: int, tenant: Tenant) -> TourPage:
+        recs, total = self.store.page(offset, limit, tenant.name)
         return TourPage(tours=[self.tour_out(r) for r in recs], total=total, offset=offset,
                         limit=limit)  # fmt: skip
 
@@ -214,6 +251,18 @@ class ServiceContext:
 
     # -- questions ------------------------------------------------------------------------
     def ask(self, tour_id: str, req: AskRequest) -> AskResponse:
+        """One question; at most ``max_pending_asks`` wait at a time (503 beyond)."""
+        with self._asks_lock:
+            if self._pending_asks >= self.settings.max_pending_asks:
+                raise Busy(f"{self._pending_asks} questions are waiting")
+            self._pending_asks += 1
+        try:
+            return self._ask(tour_id, req)
+        finally:
+            with self._asks_lock:
+                self._pending_asks -= 1
+
+    def _ask(self, tour_id: str, req: AskRequest) -> AskResponse:
         t0 = time.perf_counter()
         parsed = parse_question(req.question)  # QuestionError -> 422
         rec = self.store.get(tour_id)

@@ -26,9 +26,13 @@ from storage.exceptions import (
 __all__ = [
     "BadHeader",
     "BodyTimeout",
+    "Busy",
     "FrameOutOfRange",
     "MemoryEmpty",
+    "QuotaExceeded",
+    "RateLimited",
     "ServiceError",
+    "Unauthorized",
     "UnsupportedMediaType",
     "UploadConflict",
     "install_error_handlers",
@@ -72,6 +76,28 @@ class UploadConflict(ServiceError):
         self.headers = {"Upload-Offset": str(offset)} if offset >= 0 else {}
 
 
+class Unauthorized(ServiceError):
+    def __init__(self, why: str) -> None:
+        super().__init__(f"unauthorized: {why}")
+        self.headers = {"WWW-Authenticate": "Bearer"}
+
+
+class RateLimited(ServiceError):
+    def __init__(self, tenant: str, wait_s: float) -> None:
+        super().__init__(f"too many requests for tenant {tenant!r}; retry in {wait_s:.2f} s")
+        self.headers = {"Retry-After": str(max(1, round(wait_s + 0.5)))}
+
+
+class Busy(ServiceError):
+    def __init__(self, what: str, retry_s: int = 1) -> None:
+        super().__init__(f"the server is busy: {what}; retry in {retry_s} s")
+        self.headers = {"Retry-After": str(retry_s)}
+
+
+class QuotaExceeded(ServiceError):
+    pass
+
+
 class BadHeader(ServiceError):
     def __init__(self, name: str, got: str | None, want: str) -> None:
         super().__init__(f"header {name} must be {want}, got {got!r}")
@@ -96,6 +122,10 @@ _STATUS: tuple[tuple[type[Exception], int], ...] = (
     (FrameOutOfRange, 422),
     (ClientDisconnect, 400),
     (BadHeader, 400),
+    (Unauthorized, 401),
+    (QuotaExceeded, 403),
+    (RateLimited, 429),
+    (Busy, 503),
 )
 
 

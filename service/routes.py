@@ -12,6 +12,7 @@ from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
 from service._upload import MCAP_TYPES, media_type, receive_bytes, receive_to_file, require_mcap
+from service.auth import Tenant
 from service.context import ServiceContext
 from service.errors import UnsupportedMediaType
 from service.schemas import (
@@ -29,13 +30,36 @@ from service.uploads import receive_chunk, upload_state
 from storage._durable import temp_path
 from storage.tours import TOUR_ID_PATTERN
 
-__all__ = ["router"]
+__all__ = ["open_router", "router"]
 
-router = APIRouter()
+
+def authorize(request: Request) -> None:
+    """Every tour route: the tenant of the bearer key (401), its rate (429), and a tour id in
+    the path must be the tenant's (404 as for no tour)."""
+    ctx: ServiceContext = request.app.state.ctx
+    tenant = ctx.authenticate(request.headers.get("authorization"))
+    request.state.tenant = tenant
+    tour_id = request.path_params.get("tour_id")
+    if tour_id is not None:
+        ctx.own(tenant, tour_id)
+
+
+open_router = APIRouter()  # no key needed: liveness
+router = APIRouter(dependencies=[Depends(authorize)])
 
 
 def get_ctx(request: Request) -> ServiceContext:
     return request.app.state.ctx
+
+
+def _tenant(request: Request) -> Tenant:
+    return request.state.tenant
+
+
+def _declared(request: Request, header: str = "content-length") -> int:
+    """The size a request announces (0 when it does not), for the storage quota."""
+    raw = request.headers.get(header) or "0"
+    return int(raw) if raw.isdigit() else 0
 
 
 Ctx = Annotated[ServiceContext, Depends(get_ctx)]
@@ -68,7 +92,7 @@ _CREATE_BODY = {
 }
 
 
-@router.get("/health", response_model=Health, summary="liveness")
+@open_router.get("/health", response_model=Health, summary="liveness")
 def health(ctx: Ctx, request: Request) -> Health:
     return Health(status="ok", version=request.app.version, model=ctx.engine.version)
 
@@ -83,7 +107,8 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
     s = ctx.settings
     kind = media_type(request)
     if kind in MCAP_TYPES:
-        rec = await run_in_threadpool(ctx.store.create, None)
+        ctx.check_bytes(_tenant(request), _declared(request))
+        rec = await run_in_threadpool(ctx.create_tour, _tenant(request), None)
         try:
             tmp = ctx.store.incoming_path(rec.id)
             await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
@@ -100,7 +125,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             from fastapi.exceptions import RequestValidationError
 
             raise RequestValidationError(e.errors(include_url=False)) from None
-        out = ctx.tour_out(await run_in_threadpool(ctx.store.create, body.name))
+        out = ctx.tour_out(await run_in_threadpool(ctx.create_tour, _tenant(request), body.name))
     else:
         raise UnsupportedMediaType(kind, ("application/json", *MCAP_TYPES))
     response.headers["Location"] = f"/tours/{out.id}"
@@ -126,6 +151,7 @@ async def append_part(
     n = int(part)
     s = ctx.settings
     await run_in_threadpool(ctx.store.check_next, tour_id, n)  # 404 / 409 before the body
+    ctx.check_bytes(_tenant(request), _declared(request))
     tmp = ctx.store.incoming_path(tour_id)
     await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
     ack = await run_in_threadpool(ctx.append_part, tour_id, n, tmp)
@@ -136,10 +162,10 @@ async def append_part(
 
 @router.get("/tours", response_model=TourPage, summary="list tours (paged, oldest first)")
 def list_tours(
-    ctx: Ctx, offset: Annotated[int, Query(ge=0)] = 0,
+    ctx: Ctx, request: Request, offset: Annotated[int, Query(ge=0)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
 ) -> TourPage:  # fmt: skip
-    return ctx.list_tours(offset, min(limit, ctx.settings.max_page_size))
+    return ctx.list_tours(offset, min(limit, ctx.settings.max_page_size), _tenant(request))
 
 
 @router.get("/tours/{tour_id}", response_model=TourOut, responses=_errors(404))
@@ -249,6 +275,8 @@ async def patch_upload(
     if kind not in (*MCAP_TYPES, "application/offset+octet-stream"):
         raise UnsupportedMediaType(kind, (*MCAP_TYPES, "application/offset+octet-stream"))
     await run_in_threadpool(ctx.store.check_next, tour_id, part)
+    if request.headers.get("upload-offset") == "0":
+        ctx.check_bytes(_tenant(request), _declared(request, "upload-length"))
     s = ctx.settings
     d = ctx.store.tour_dir(tour_id)
     async with ctx.upload_lock(tour_id, part):

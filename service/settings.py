@@ -41,3 +41,5 @@ class Settings(BaseModel):
     max_instances: int = Field(default=32, ge=1)
     max_egocentric_frames: int = Field(default=4, ge=1)
     max_page_size: int = Field(default=100, ge=1)
+    keys_file: Path | None = None  # None: the embedded single-user mode (service/auth.py)
+    max_pending_asks: int = Field(default=64, ge=1)  # more waiting questions answer 503

@@ -56,7 +56,8 @@ CREATE TABLE IF NOT EXISTS tours (
     last_stamp_ns INTEGER,
     parts_in_memory INTEGER NOT NULL DEFAULT 0,
     frames_in_memory INTEGER NOT NULL DEFAULT 0,
-    last_error TEXT
+    last_error TEXT,
+    tenant TEXT NOT NULL DEFAULT 'local'
 );
 CREATE TABLE IF NOT EXISTS parts (
     tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
@@ -92,6 +93,9 @@ class TourStatus(StrEnum):
     FAILED = "failed"  # ingesting a stored part failed (see last_error)
 
 
+LOCAL_TENANT = "local"  # the embedded single-user mode's tenant
+
+
 @dataclass(frozen=True)
 class TourRecord:
     id: str
@@ -103,6 +107,7 @@ class TourRecord:
     parts_in_memory: int
     frames_in_memory: int
     last_error: str | None
+    tenant: str = LOCAL_TENANT
 
     @property
     def status(self) -> TourStatus:
@@ -161,6 +166,7 @@ def _record(row: sqlite3.Row) -> TourRecord:
     return TourRecord(
         row["id"], row["name"], row["created_ns"], row["parts"], row["frames"],
         row["last_stamp_ns"], row["parts_in_memory"], row["frames_in_memory"], row["last_error"],
+        row["tenant"],
     )  # fmt: skip
 
 
@@ -190,6 +196,10 @@ class TourStore:
         for c in ("x", "y", "z"):  # an index made before camera positions were kept
             if c not in cols:
                 self._db.execute(f"ALTER TABLE frames ADD COLUMN {c} REAL")
+        if "tenant" not in {r["name"] for r in self._db.execute("PRAGMA table_info(tours)")}:
+            self._db.execute(
+                f"ALTER TABLE tours ADD COLUMN tenant TEXT NOT NULL DEFAULT '{LOCAL_TENANT}'"
+            )
         self._lock = threading.RLock()
         self._append_locks: dict[str, threading.Lock] = {}
 
@@ -218,7 +228,7 @@ class TourStore:
             raise TourNotFound(tour_id)
         return self.tours_dir / tour_id
 
-    def create(self, name: str | None = None) -> TourRecord:
+    def create(self, name: str | None = None, tenant: str = LOCAL_TENANT) -> TourRecord:
         tour_id = secrets.token_hex(8)
         parts = self.tour_dir(tour_id) / "parts"
         parts.mkdir(parents=True)
@@ -226,8 +236,8 @@ class TourStore:
         fsync_dir(self.tours_dir)
         with self._tx() as db:
             db.execute(
-                "INSERT INTO tours (id, name, created_ns) VALUES (?, ?, ?)",
-                (tour_id, name, time.time_ns()),
+                "INSERT INTO tours (id, name, created_ns, tenant) VALUES (?, ?, ?, ?)",
+                (tour_id, name, time.time_ns(), tenant),
             )
         return self.get(tour_id)
 
@@ -237,13 +247,33 @@ class TourStore:
             raise TourNotFound(tour_id)
         return _record(rows[0])
 
-    def page(self, offset: int = 0, limit: int = 50) -> tuple[list[TourRecord], int]:
-        """A page of tours, oldest first, and the number of tours."""
+    def owned(self, tour_id: str, tenant: str) -> TourRecord:
+        """The tour if it belongs to ``tenant``; TourNotFound otherwise (another tenant's tour
+        is indistinguishable from none)."""
+        rec = self.get(tour_id)
+        if rec.tenant != tenant:
+            raise TourNotFound(tour_id)
+        return rec
+
+    def page(
+        self, offset: int = 0, limit: int = 50, tenant: str | None = None
+    ) -> tuple[list[TourRecord], int]:
+        """A page of tours (of ``tenant``, or all), oldest first, and their number."""
+        where, args = ("WHERE tenant = ?", (tenant,)) if tenant is not None else ("", ())
         rows = self._query(
-            "SELECT * FROM tours ORDER BY created_ns, id LIMIT ? OFFSET ?", (limit, offset)
+            f"SELECT * FROM tours {where} ORDER BY created_ns, id LIMIT ? OFFSET ?",
+            (*args, limit, offset),
         )
-        total = self._query("SELECT COUNT(*) AS n FROM tours")[0]["n"]
+        total = self._query(f"SELECT COUNT(*) AS n FROM tours {where}", args)[0]["n"]
         return [_record(r) for r in rows], int(total)
+
+    def usage(self, tenant: str) -> tuple[int, int]:
+        """(tours, stored part bytes) of a tenant, for quotas."""
+        row = self._query(
+            "SELECT COUNT(DISTINCT t.id) AS n, COALESCE(SUM(p.bytes), 0) AS b FROM tours t "
+            "LEFT JOIN parts p ON p.tour_id = t.id WHERE t.tenant = ?", (tenant,),
+        )[0]  # fmt: skip
+        return int(row["n"]), int(row["b"])
 
     def ids_behind(self) -> list[str]:
         """Tours whose memory lacks stored parts and has no error (to ingest on start)."""
