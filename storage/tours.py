@@ -158,7 +158,8 @@ def scan_part(path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 
         if stamps and frame.stamp_ns <= stamps[-1]:
             raise InvalidTour(f"two colour frames at {frame.stamp_ns} ns; stamps must increase")
         stamps.append(frame.stamp_ns)
-        positions.append(tuple(float(v) for v in frame.c2w[:3, 3]))
+        x, y, z = (float(v) for v in frame.c2w[:3, 3])
+        positions.append((x, y, z))
     return PartScan(stamps, positions)
 
 
@@ -346,7 +347,7 @@ class TourStore:
                         (tour_id, part, sha, size, new.frames, new.first_frame,
                          new.first_stamp_ns, new.last_stamp_ns),
                     )  # fmt: skip
-                    pos = scan.positions or [(None, None, None)] * len(scan.stamps_ns)
+                    pos: list = scan.positions or [(None, None, None)] * len(scan.stamps_ns)
                     db.executemany(
                         "INSERT INTO frames (tour_id, idx, stamp_ns, x, y, z) "
                         "VALUES (?, ?, ?, ?, ?, ?)",
