@@ -18,9 +18,11 @@ The weights folder's layout and the untrained stand-ins are in `models._evalmode
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import time
+import zlib
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
@@ -45,6 +47,7 @@ from models.metrics import (
     to_grid,
 )
 from models.pipeline import Frames, Pipeline
+from models.pose_noise import PoseNoise
 from models.question import QuestionEncoder, parse_question
 from models.temporal import N_SEGMENTS
 from storage.conventions import MapGeometry, category_id
@@ -79,13 +82,16 @@ QUESTION_TYPES = ("spatial", "first", "last")
 class EvalConfig:
     """threshold: answer probability for a positive cell; ego_frames / ego_min_pixels: the
     egocentric frames per question (K) and the answer pixels a frame needs; chunk_steps:
-    EgoBuffer chunk length; question_batch: questions per LingUNet call (bounds memory)."""
+    EgoBuffer chunk length; question_batch: questions per LingUNet call (bounds memory);
+    pose_noise: `models.pose_noise.PoseNoise` text, applied to the poses the memory is built
+    from (scoring and ground truth keep the exact poses)."""
 
     threshold: float = 0.5
     ego_frames: int = 10
     ego_min_pixels: int = 50
     chunk_steps: int = 20
     question_batch: int = 4
+    pose_noise: str = "none"
 
 
 # -- one tour -------------------------------------------------------------------------------
@@ -258,10 +264,11 @@ def evaluate_tour(
                 )
         stitcher.add(feats, frames.c2w)
 
+    noisy = PoseNoise.parse(cfg.pose_noise).stream(seed=zlib.crc32(label.encode()))
     batch: list[TourFrame] = []
     for frame in _reporting(read_frames(path), progress, f"{label} ingest", n_frames):
         pixels.append(answer_pixels(frame.instances, answers))
-        batch.append(frame)
+        batch.append(dataclasses.replace(frame, c2w=noisy(frame.c2w)))
         if len(batch) == pipe.cfg.encode_batch:
             run_batch(batch)
             batch = []
@@ -454,6 +461,7 @@ def evaluate(
         "questions": n_questions,
         "weights": None if random_init else str(weights),
         "random_init": random_init,
+        "pose_noise": (config or EvalConfig()).pose_noise,
         "shared_s": round(timer.seconds.get("shared", 0.0), 2),
         "wall_s": round(time.perf_counter() - t0, 2),
         "cpu_s": round(time.process_time() - c0, 2),

@@ -155,7 +155,8 @@ class _Progresses:
 def _cmd_eval(args: argparse.Namespace) -> int:
     import tempfile
 
-    from models.evaluate import evaluate, format_table, tour_files
+    from models.evaluate import EvalConfig, evaluate, format_table, tour_files
+    from models.pose_noise import PoseNoise
 
     weights = Path(args.weights) if args.weights else Path(__file__).parents[1] / "weights"
     progress = _Progresses()
@@ -165,6 +166,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                            progress=progress)  # fmt: skip
         result = evaluate(tours, None if args.random_init else weights,
                           random_init=args.random_init, methods=args.methods,
+                          config=EvalConfig(pose_noise=str(PoseNoise.parse(args.pose_noise))),
                           progress=progress)  # fmt: skip
     result["args"] = {k: v for k, v in vars(args).items() if k != "func"}
     print(format_table(result))
@@ -369,6 +371,11 @@ def _parser() -> argparse.ArgumentParser:
                              "Ours+temporal"))  # fmt: skip
     ev.add_argument("--cache", default=None, help="keep / reuse the tours here (default: temp)")
     ev.add_argument("--json", default=None, help="also write the result here")
+    ev.add_argument(
+        "--pose-noise",
+        default="none",
+        help="none | independent:K | drift[:K]: noisy poses build the memory",
+    )
     ev.set_defaults(func=_cmd_eval)
 
     bp = sub.add_parser("bench", help="ingest and ask speed, memory size (and: bench sim)")

@@ -199,3 +199,18 @@ def test_evaluate_skips_methods_without_weights(tiny_tour, tmp_path) -> None:
     }
     assert r["methods"]["SMNetDecoder"]["topdown"]["n"] == r["questions"]
     assert r["methods"]["Ours+temporal"]["topdown"]["n"] == r["questions"]
+
+
+def test_pose_noise_changes_the_memory_not_the_truth(tiny_tour, tiny_result) -> None:
+    """test that --pose-noise builds the memory from noisy poses (other answers, same
+    questions and ground truth) and is recorded in the result."""
+    from models.evaluate import EvalConfig
+
+    noisy = evaluate([tiny_tour], random_init=True, sizes=TINY_SIZES,
+                     methods=["Ours+temporal", "SMNetDecoder"],
+                     config=EvalConfig(pose_noise="independent:1"))  # fmt: skip
+    assert noisy["pose_noise"] == "independent:1" and tiny_result["pose_noise"] == "none"
+    assert noisy["questions"] == tiny_result["questions"]
+    a = noisy["methods"]["SMNetDecoder"]["topdown"]
+    b = tiny_result["methods"]["SMNetDecoder"]["topdown"]
+    assert a != b  # the noisy memory answers differently
