@@ -54,6 +54,7 @@ HEAD_FILES = {  # method -> (folder under the weights dir, head checkpoint)
     },
 }
 QUESTION_FILE = CHECKPOINT_FILES["question_encoder"]
+THRESHOLDS_FILE = "thresholds.json"  # method -> answer threshold calibrated on val
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class Models:
     ingest: Pipeline | None
     heads: dict[Method, Any]
     skipped: dict[Method, str]
+    thresholds: dict[Method, float] = field(default_factory=dict)  # calibrated (thresholds.json)
 
 
 def _first_missing(paths: Iterable[Path]) -> str | None:
@@ -132,7 +134,11 @@ def load_models(
                     f"{enc.config.feat_dim}-d features expected"
                 )
             heads[method] = (net, q.eval())
-    return Models(_ingest_pipeline(heads, enc, mem, cfg), heads, skipped)
+    thresholds = {}
+    if (d / THRESHOLDS_FILE).is_file():
+        raw = json.loads((d / THRESHOLDS_FILE).read_text())
+        thresholds = {Method(k): float(v) for k, v in raw.items()}
+    return Models(_ingest_pipeline(heads, enc, mem, cfg), heads, skipped, thresholds)
 
 
 def _ingest_pipeline(

@@ -86,7 +86,8 @@ class EvalConfig:
     pose_noise: `models.pose_noise.PoseNoise` text, applied to the poses the memory is built
     from (scoring and ground truth keep the exact poses)."""
 
-    threshold: float = 0.5
+    threshold: float | None = None  # None: each method's calibrated one (thresholds.json), or 0.5
+    fast: bool = False  # Ours / Ours+temporal through the service's fast path (bf16, cached)
     ego_frames: int = 10
     ego_min_pixels: int = 50
     chunk_steps: int = 20
@@ -331,9 +332,14 @@ def _topdown_predictions(
             temporal(N_SEGMENTS)
     out: dict[Method, np.ndarray] = {}
     for m in methods:
+        thr = cfg.threshold if cfg.threshold is not None else models.thresholds.get(m, 0.5)
         with timer.time(m):
             head = models.heads[m]
-            if m in (Method.OURS, Method.OURS_TEMPORAL):
+            if m in (Method.OURS, Method.OURS_TEMPORAL) and cfg.fast:
+                probs = torch.cat([head.set_fast(True).answer_many(state, texts[i : i + 8])
+                                   for i in range(0, len(texts), 8)])  # fmt: skip
+                pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
+            elif m in (Method.OURS, Method.OURS_TEMPORAL):
                 probs = _answer_probs(
                     head.lingunet,
                     _map_input(head, state, temporal),
@@ -341,11 +347,11 @@ def _topdown_predictions(
                     observed,
                     cfg.question_batch,
                 )
-                pred = to_grid((probs >= cfg.threshold).numpy(), state.geom, gt.geom)
+                pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
             elif m is Method.LANG_ONLY:
                 x = temporal(head[0].config.n_segments)  # (1, S, R, Cc)
                 probs = _answer_probs(head[0], x, q_emb[m], observed, cfg.question_batch)
-                pred = to_grid((probs >= cfg.threshold).numpy(), state.geom, gt.geom)
+                pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
             elif m is Method.SMNET_DECODER:  # `smnet_decoder_answer`, the decoder run once
                 decoded = models.ingest.memory_model.decode(state.feature_map())  # (1, K, R, Cc)
                 labels = (decoded[0].argmax(0) * observed).numpy()  # (R, Cc), 0 unobserved
@@ -355,7 +361,7 @@ def _topdown_predictions(
                 assert semseg is not None  # made on the ground-truth grid
                 pred = np.stack([semseg.answer(c).numpy() for c in cats])
             else:
-                pred = (stitched[m] >= cfg.threshold).numpy()
+                pred = (stitched[m] >= thr).numpy()
             out[m] = pred.astype(bool) & gt.observed_map
     return out
 
@@ -462,6 +468,8 @@ def evaluate(
         "weights": None if random_init else str(weights),
         "random_init": random_init,
         "pose_noise": (config or EvalConfig()).pose_noise,
+        "fast_path": (config or EvalConfig()).fast,
+        "thresholds": {m.value: t for m, t in models.thresholds.items()},
         "shared_s": round(timer.seconds.get("shared", 0.0), 2),
         "wall_s": round(time.perf_counter() - t0, 2),
         "cpu_s": round(time.process_time() - c0, 2),

@@ -70,6 +70,7 @@ class PipelineConfig:
     cell_m: float = CELL_M
     encode_batch: int = 8
     memory_quant: int = 127  # GRU states on the int8 grid: 1 byte a channel on disk, exactly
+    answer_threshold: float = 0.5  # calibrated on val by `emqa train` (the qa stage)
 
 
 @dataclass(frozen=True)
@@ -275,7 +276,8 @@ class Pipeline:
         """(box, LingUNet encoder levels, observed crop) for this version of the memory,
         computed once and kept in ``state.cache``; None when nothing was observed."""
         key = (state.temporal.n_frames, state.geom, self.fast)
-        hit = state.cache.get("answer")
+        slot = ("answer", id(self.lingunet))  # pipelines sharing a memory keep their own
+        hit = state.cache.get(slot)
         if hit is not None and hit[0] == key:
             return hit[1]
         g = state.geom
@@ -290,7 +292,7 @@ class Pipeline:
         with self._autocast():
             enc = self.lingunet.encode(x)
         value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float())
-        state.cache["answer"] = (key, value)
+        state.cache[slot] = (key, value)
         return value
 
     @torch.no_grad()

@@ -22,7 +22,7 @@ import math
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +49,8 @@ log = logging.getLogger(__name__)
 STAGES = ("encoder", "memory", "qa", "egobuffer")
 SAVE_EVERY_S = 180.0
 SHORT_LEN = 20
+# answer thresholds tried on the val short tours; the best one ships with each head
+CALIBRATION_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 CROP = 250
 
 
@@ -459,18 +461,29 @@ def train_qa(
     for name, (head, qenc) in heads.items():
         head.eval()
         qenc.eval()
-        ious = []
+        ious: dict[float, list[float]] = {t: [] for t in CALIBRATION_THRESHOLDS}
         with torch.no_grad():
             for mem, temporal, texts, targets in val:
                 probs = torch.sigmoid(head.answer_batch(_head_input(name, mem, temporal),
                                                         qenc.encode_texts(texts)))  # fmt: skip
-                for p, t in zip(probs >= 0.5, targets, strict=True):
-                    ious.append(mask_scores(p.numpy(), t.numpy()).iou)
+                for thr, scores in ious.items():
+                    for p, t in zip(probs >= thr, targets, strict=True):
+                        scores.append(mask_scores(p.numpy(), t.numpy()).iou)
+        by_thr = {t: float(np.mean(v)) for t, v in ious.items() if v}
+        best = max(by_thr, key=by_thr.__getitem__) if by_thr else 0.5
         quality[name] = {
-            "short_tour_iou": float(np.mean(ious)) if ious else None,
-            "questions": len(ious),
+            "short_tour_iou": by_thr.get(0.5),
+            "threshold": best,
+            "short_tour_iou_at_threshold": by_thr.get(best),
+            "iou_by_threshold": {f"{t:g}": round(v, 4) for t, v in by_thr.items()},
+            "questions": len(ious[0.5]),
         }
     say(f"qa done: {quality}")
+    pcfg = replace(pcfg, answer_threshold=quality["ours+temporal"]["threshold"])
+    (out / "thresholds.json").write_text(json.dumps(
+        {"Ours+temporal": quality["ours+temporal"]["threshold"],
+         "Ours": quality["ours"]["threshold"], "LangOnly": quality["langonly"]["threshold"]},
+        indent=1) + "\n")  # fmt: skip
     # the pipeline folder (Ours+temporal) and the other heads beside it
     head, qenc = heads["ours+temporal"]
     head.save_checkpoint(out / "lingunet.safetensors")

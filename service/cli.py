@@ -166,7 +166,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                            progress=progress)  # fmt: skip
         result = evaluate(tours, None if args.random_init else weights,
                           random_init=args.random_init, methods=args.methods,
-                          config=EvalConfig(pose_noise=str(PoseNoise.parse(args.pose_noise))),
+                          config=EvalConfig(pose_noise=str(PoseNoise.parse(args.pose_noise)),
+                                            fast=args.fast, threshold=args.threshold),
                           progress=progress)  # fmt: skip
     result["args"] = {k: v for k, v in vars(args).items() if k != "func"}
     print(format_table(result))
@@ -281,8 +282,8 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--answer-threshold",
         type=float,
-        default=0.5,
-        help="answer probability at which a cell is in the mask",
+        default=None,
+        help="answer probability at which a cell is in the mask (default: the weights')",
     )
     serve.add_argument("--max-part-mb", type=int, default=2048, help="largest MCAP part accepted")
     serve.add_argument(
@@ -371,6 +372,17 @@ def _parser() -> argparse.ArgumentParser:
                              "Ours+temporal"))  # fmt: skip
     ev.add_argument("--cache", default=None, help="keep / reuse the tours here (default: temp)")
     ev.add_argument("--json", default=None, help="also write the result here")
+    ev.add_argument(
+        "--fast",
+        action="store_true",
+        help="Ours / Ours+temporal through the service's fast path (bf16, cached)",
+    )
+    ev.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="answer threshold for every method (default: the calibrated ones)",
+    )
     ev.add_argument(
         "--pose-noise",
         default="none",

@@ -61,6 +61,8 @@ class ServiceContext:
         )  # fmt: skip
         self.batcher = AnswerBatcher(self.engine, settings.ask_batch_window_ms / 1000.0)
         self._upload_locks: dict[tuple[str, int], asyncio.Lock] = {}
+        t = settings.answer_threshold
+        self.threshold = t if t is not None else self.engine.pipeline.cfg.answer_threshold
         self.keys = KeyRing(settings.keys_file)
         self.limiter = RateLimiter()
         self._pending_asks = 0
@@ -222,7 +224,7 @@ class ServiceContext:
         snap = self._ready_snapshot(tour_id)
         state, g = snap.state, snap.state.geom
         answers = [
-            AnswerProducts(q, self.batcher.answer(state, q) >= self.settings.answer_threshold)
+            AnswerProducts(q, self.batcher.answer(state, q) >= self.threshold)
             for q in self.store.questions(tour_id)
         ]
         every = max(1, math.ceil(snap.frames / max_mask_frames))
@@ -277,7 +279,7 @@ class ServiceContext:
             raise FrameOutOfRange(req.frames, snap.frames, s.max_egocentric_frames)
         state, geom = snap.state, snap.state.geom
         probs = self.batcher.answer(state, req.question)  # (rows, cols)
-        mask = probs >= s.answer_threshold
+        mask = probs >= self.threshold
         self.store.record_question(tour_id, req.question)
         found = regions(mask, geom, s.min_instance_cells, s.max_instances)
         seen = [self.engine.seen_frames(state, r.cells) for r in found]
@@ -305,7 +307,7 @@ class ServiceContext:
             frames_in_memory=snap.frames,
             topdown=TopdownMask(
                 origin_m=(geom.origin_x, geom.origin_y), cell_m=geom.cell_m, rows=geom.rows,
-                cols=geom.cols, png_base64=png_base64(mask), threshold=s.answer_threshold,
+                cols=geom.cols, png_base64=png_base64(mask), threshold=self.threshold,
             ),
             instances=instances,
             egocentric=ego,

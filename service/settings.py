@@ -36,7 +36,8 @@ class Settings(BaseModel):
     ingest_workers: int = Field(default=2, ge=1)
     ingest_batch_frames: int = Field(default=16, ge=1)
     ask_batch_window_ms: float = Field(default=2.0, ge=0)
-    answer_threshold: float = Field(default=0.5, gt=0, lt=1)
+    # None: the threshold calibrated with the weights (pipeline.json answer_threshold)
+    answer_threshold: float | None = Field(default=None, gt=0, lt=1)
     min_instance_cells: int = Field(default=100, ge=1)  # 0.04 m² at 2 cm: no specks
     max_instances: int = Field(default=32, ge=1)
     max_egocentric_frames: int = Field(default=4, ge=1)
