@@ -195,6 +195,29 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import_tum(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from storage.tum import TumOptions, import_tum, parse_camera
+
+    opts = TumOptions(camera=parse_camera(args.camera), every=args.every,
+                      blur_threshold=args.blur_threshold, max_dt=args.max_dt,
+                      erode_px=args.erode_px, up=args.up)  # fmt: skip
+    out = Path(args.out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        summary = import_tum(args.dir, tmp, opts, _Progress(f"tum {Path(args.dir).name}"))
+        if not summary.kept:
+            sys.stderr.write(f"emqa: error: {summary.notes[0]}\n")
+            print(json.dumps(asdict(summary)))
+            return 1
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    print(json.dumps({**asdict(summary), "out": str(out)}))
+    return 0
+
+
 def _cmd_keys_add(args: argparse.Namespace) -> int:
     from service.auth import add_key
 
@@ -292,6 +315,30 @@ def _parser() -> argparse.ArgumentParser:
         help="API keys of the tenants (emqa keys add); none: single-user mode",
     )
     serve.set_defaults(func=_cmd_serve)
+
+    imp = sub.add_parser("import", help="real recordings to tours").add_subparsers(
+        dest="importer", required=True
+    )
+    tum = imp.add_parser("tum", help="a TUM RGB-D sequence folder (the paper's preprocessing)")
+    tum.add_argument("dir", help="the folder with rgb.txt, depth.txt, groundtruth.txt")
+    tum.add_argument("--out", required=True, help="output .mcap")
+    tum.add_argument("--camera", default="fr1", help="fr1 | fr2 | fr3 | FX,FY,CX,CY")
+    tum.add_argument("--every", type=int, default=10, help="keep every n-th frame")
+    tum.add_argument(
+        "--blur-threshold",
+        type=float,
+        default=100.0,
+        help="drop frames whose variance of the Laplacian is below this",
+    )
+    tum.add_argument("--max-dt", type=float, default=0.02, help="colour-depth association, s")
+    tum.add_argument("--erode-px", type=int, default=20, help="erode valid depth by this disc")
+    tum.add_argument(
+        "--up",
+        choices=("z", "y", "-y", "auto"),
+        default="z",
+        help="the world's up axis (auto: from the cameras' mean down direction)",
+    )
+    tum.set_defaults(func=_cmd_import_tum)
 
     keys = sub.add_parser("keys", help="API keys of tenants").add_subparsers(
         dest="keys", required=True
