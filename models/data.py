@@ -39,6 +39,20 @@ class HouseData:
     intr: Intrinsics
     gt: GroundTruth
     observed: list[np.ndarray]
+    # the poses the models see: ``c2w``, or a noisy copy (`with_pose_noise`); ground truth,
+    # observed cells and answers always use the exact ``c2w``
+    c2w_model: np.ndarray | None = None
+
+    def model_poses(self) -> np.ndarray:
+        return self.c2w if self.c2w_model is None else self.c2w_model
+
+    def with_pose_noise(self, noise: str, seed: int) -> HouseData:
+        """The house with noisy poses for the models (`models.pose_noise`)."""
+        from models.pose_noise import PoseNoise
+
+        f = PoseNoise.parse(noise).stream(seed)
+        self.c2w_model = np.stack([f(c) for c in self.c2w])
+        return self
 
     def __len__(self) -> int:
         return len(self.rgb)

@@ -106,9 +106,12 @@ class _Stage:
         tmp.replace(self.state_path)
 
 
-def _houses(folder: Path, rng: np.random.Generator, every: int, observed: bool):
+def _houses(
+    folder: Path, rng: np.random.Generator, every: int, observed: bool, pose_noise: str = "none"
+):
     """Endless shuffled stream of loaded houses, the next one loading in a thread; the folder is
-    listed again after each pass, so tours written meanwhile join in."""
+    listed again after each pass, so tours written meanwhile join in. ``pose_noise``: the
+    models see noisy poses (a new draw each time a house comes round)."""
     pool = ThreadPoolExecutor(1)
     order: list[Path] = []
 
@@ -122,6 +125,8 @@ def _houses(folder: Path, rng: np.random.Generator, every: int, observed: bool):
     while True:
         house = fut.result()
         fut = pool.submit(load_house, nxt(), every, None, observed)
+        if pose_noise != "none":
+            house.with_pose_noise(pose_noise, int(rng.integers(1 << 31)))
         yield house
 
 
@@ -247,7 +252,7 @@ def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder):
     sem = np.zeros((CROP, CROP), np.int64)
     g = house.gt.semantic_map[t.row0 : t.row0 + CROP, t.col0 : t.col0 + CROP]
     sem[: g.shape[0], : g.shape[1]] = g
-    return feats, depth, torch.from_numpy(house.c2w[idx]), torch.from_numpy(sem)
+    return feats, depth, torch.from_numpy(house.model_poses()[idx]), torch.from_numpy(sem)
 
 
 def _short_tours(house: HouseData, rng: np.random.Generator, count: int) -> list[ShortTour]:
@@ -285,6 +290,7 @@ def train_memory(
     say: Callable[[str], None],
     lr: float = 1e-3,
     seed: int = 1,
+    pose_noise: str = "none",
 ) -> dict:
     st = _Stage("memory", out, minutes, say)
     torch.manual_seed(seed)
@@ -297,7 +303,7 @@ def train_memory(
     mods = {"model": model, "opt": opt}
     st.resume(mods)
     pcfg = PipelineConfig()
-    houses = _houses(data / "train", rng, every=1, observed=False)
+    houses = _houses(data / "train", rng, every=1, observed=False, pose_noise=pose_noise)
     losses: list[float] = []
     while not st.done():
         house = next(houses)
@@ -418,6 +424,7 @@ def train_qa(
     houses_for_cache: int | None = 12,
     tours_per_house: int = 24,
     seed: int = 2,
+    pose_noise: str = "none",
 ) -> dict:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -428,6 +435,8 @@ def train_qa(
     cache: list = []
     for i, f in enumerate(files):
         house = load_house(f, observed=False)
+        if pose_noise != "none":
+            house.with_pose_noise(pose_noise, seed + i)
         cache += _qa_samples(house, encoder, model, rng, tours_per_house, pcfg)
         say(f"qa: memories of house {i + 1}/{len(files)}: {len(cache)} short tours")
     val = _qa_samples(load_house(tour_files(data / "val")[0], observed=False), encoder, model,
@@ -470,7 +479,7 @@ def train_qa(
                     for p, t in zip(probs >= thr, targets, strict=True):
                         scores.append(mask_scores(p.numpy(), t.numpy()).iou)
         by_thr = {t: float(np.mean(v)) for t, v in ious.items() if v}
-        best = max(by_thr, key=by_thr.__getitem__) if by_thr else 0.5
+        best = max(by_thr, key=lambda t: (by_thr[t], -abs(t - 0.5))) if by_thr else 0.5
         quality[name] = {
             "short_tour_iou": by_thr.get(0.5),
             "threshold": best,
@@ -510,7 +519,7 @@ def _camera_window(house: HouseData, t: ShortTour) -> tuple[int, int]:
     """(row0, col0) of the CROP x CROP window centred on the short tour's mean camera position
     (how the evaluator stitches EgoBuffer chunks back onto a tour's map)."""
     g = house.gt.geom
-    xy = house.c2w[t.start : t.start + t.length, :2, 3].mean(axis=0)
+    xy = house.model_poses()[t.start : t.start + t.length, :2, 3].mean(axis=0)
     c0 = round((xy[0] - g.origin_x) / g.cell_m - CROP / 2)
     r0 = round((xy[1] - g.origin_y) / g.cell_m - CROP / 2)
     return r0, c0
@@ -548,6 +557,7 @@ def train_egobuffer(
     weight_decay: float = 4e-4,
     accumulate: int = 4,
     seed: int = 3,
+    pose_noise: str = "none",
 ) -> dict:
     """EgoBuffer-Avg/GRU/Attn side by side on the short tours' frames (encoder frozen)."""
     torch.manual_seed(seed)
@@ -561,7 +571,7 @@ def train_egobuffer(
     }
     opts, mods = _optimise_heads(heads, lr, weight_decay)
     st.resume(mods)
-    houses = _houses(data / "train", rng, every=1, observed=False)
+    houses = _houses(data / "train", rng, every=1, observed=False, pose_noise=pose_noise)
     losses: dict[str, list[float]] = {n: [] for n in heads}
     while not st.done():
         house = next(houses)
@@ -601,8 +611,11 @@ def train(
     minutes: dict[str, float],
     say: Callable[[str], None] = log.info,
     restart: bool = False,
+    pose_noise: str = "none",
 ) -> dict:
-    """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``."""
+    """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
+    ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
+    from noisy poses (the paper's retraining study); the labels stay exact."""
     data, out = Path(data), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.json"
@@ -626,7 +639,10 @@ def train(
         if restart:
             (out / ".train" / f"{stage}.pt").unlink(missing_ok=True)
         t0 = time.time()
-        result = fns[stage](data, out, minutes[stage], say)
+        extra = {"pose_noise": pose_noise} if stage != "encoder" else {}
+        result = fns[stage](data, out, minutes[stage], say, **extra)
+        if extra:
+            result["pose_noise"] = pose_noise
         result["data"] = str(data)
         result["wall_s"] = round(time.time() - t0, 1)
         record[stage] = result

@@ -123,6 +123,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from models.pose_noise import PoseNoise
     from models.train import STAGES, train
 
     stages = list(STAGES) if args.stage == "all" else [args.stage]
@@ -137,7 +138,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         sys.stderr.write(msg + "\n")
         sys.stderr.flush()
 
-    record = train(args.data, args.out, stages, minutes, say, restart=args.restart)
+    record = train(args.data, args.out, stages, minutes, say, restart=args.restart,
+                   pose_noise=str(PoseNoise.parse(args.pose_noise)))  # fmt: skip
     print(json.dumps(record))
     return 0
 
@@ -404,6 +406,11 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--qa-minutes", type=float, default=25.0)
     tr.add_argument("--egobuffer-minutes", type=float, default=10.0)
     tr.add_argument("--restart", action="store_true", help="retrain stages already trained")
+    tr.add_argument(
+        "--pose-noise",
+        default="none",
+        help="memories built from noisy poses: none | independent:K | drift[:K]",
+    )
     tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("eval", help="Table 1: every method on generated held-out houses")
