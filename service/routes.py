@@ -3,6 +3,8 @@ blocks)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
@@ -26,9 +28,12 @@ from service.schemas import (
     TourPage,
     UploadStatus,
 )
+from service.tum_upload import ZIP_TYPES, import_zip
 from service.uploads import receive_chunk, upload_state
 from storage._durable import temp_path
+from storage.exceptions import InvalidTour
 from storage.tours import TOUR_ID_PATTERN
+from storage.tum import TumOptions, parse_camera
 
 __all__ = ["open_router", "router"]
 
@@ -54,6 +59,21 @@ def get_ctx(request: Request) -> ServiceContext:
 
 def _tenant(request: Request) -> Tenant:
     return request.state.tenant
+
+
+def _tum_options(request: Request) -> TumOptions:
+    """TUM import options from the query (camera, every, blur_threshold, max_dt, erode_px,
+    up), the paper's preprocessing by default; 422 naming a bad one."""
+    q = request.query_params
+    try:
+        return TumOptions(
+            camera=parse_camera(q.get("camera", "fr1")), every=int(q.get("every", 10)),
+            blur_threshold=float(q.get("blur_threshold", 100.0)),
+            max_dt=float(q.get("max_dt", 0.02)), erode_px=int(q.get("erode_px", 20)),
+            up=q.get("up", "z"),
+        )  # fmt: skip
+    except ValueError as e:
+        raise InvalidTour(f"TUM import options: {e}") from None
 
 
 def _declared(request: Request, header: str = "content-length") -> int:
@@ -117,6 +137,25 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             await run_in_threadpool(ctx.delete_tour, rec.id)  # nothing stored half
             raise
         out = ack.tour
+    elif kind in ZIP_TYPES:  # a zipped TUM RGB-D sequence, imported to part 1
+        opts = _tum_options(request)
+        ctx.check_bytes(_tenant(request), _declared(request))
+        rec = await run_in_threadpool(ctx.create_tour, _tenant(request), None)
+        try:
+            tmp = ctx.store.incoming_path(rec.id)
+            await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
+            part = ctx.store.incoming_path(rec.id)
+            try:
+                summary = await run_in_threadpool(import_zip, tmp, part, opts,
+                                                  4 * s.max_part_bytes)  # fmt: skip
+            finally:
+                tmp.unlink(missing_ok=True)
+            ack = await run_in_threadpool(ctx.append_part, rec.id, 1, part)
+        except BaseException:
+            await run_in_threadpool(ctx.delete_tour, rec.id)  # nothing stored half
+            raise
+        out = ack.tour
+        response.headers["X-Emqa-Import"] = json.dumps(dataclasses.asdict(summary))
     elif kind in ("application/json", ""):
         raw = await receive_bytes(request, s.max_json_bytes, s.body_idle_timeout_s)
         try:
@@ -127,7 +166,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             raise RequestValidationError(e.errors(include_url=False)) from None
         out = ctx.tour_out(await run_in_threadpool(ctx.create_tour, _tenant(request), body.name))
     else:
-        raise UnsupportedMediaType(kind, ("application/json", *MCAP_TYPES))
+        raise UnsupportedMediaType(kind, ("application/json", *MCAP_TYPES, *ZIP_TYPES))
     response.headers["Location"] = f"/tours/{out.id}"
     return out
 

@@ -46,6 +46,12 @@ class TumOptions:
     max_pose_gap: float = 0.1
     up: str = "z"
 
+    def __post_init__(self) -> None:
+        if self.up not in ("z", "y", "-y", "auto"):
+            raise ValueError(f"up must be z, y, -y or auto, not {self.up!r}")
+        if self.every < 1 or self.erode_px < 0 or self.max_dt <= 0 or self.blur_threshold < 0:
+            raise ValueError("every >= 1, erode_px >= 0, max_dt > 0, blur_threshold >= 0")
+
 
 @dataclass
 class TumSummary:
@@ -192,8 +198,6 @@ def import_tum(
     """Write the sequence in ``folder`` as a tour file ``out``; returns what was kept and why
     frames were dropped."""
     opts, folder = opts or TumOptions(), Path(folder)
-    if opts.every < 1 or opts.erode_px < 0 or opts.max_dt <= 0:
-        raise ValueError("every >= 1, erode_px >= 0 and max_dt > 0 are required")
     rgb = _list(folder / "rgb.txt")
     depth = _list(folder / "depth.txt")
     traj = _Trajectory(_list(folder / "groundtruth.txt"), folder / "groundtruth.txt")

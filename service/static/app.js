@@ -50,6 +50,17 @@ async function upload(file) {
   if (!file.size) throw new Error(`${file.name} is empty`);
   bar.hidden = false;
   bar.value = 0;
+  if (/\.zip$/i.test(file.name)) {  // a zipped TUM RGB-D sequence: imported by the server
+    const tour = await uploadZip(file, (done) => {
+      bar.value = done / file.size;
+      status.textContent = done < file.size ? `${file.name}: ${mb(done)} of ${mb(file.size)} MB sent`
+        : `${file.name}: importing the TUM sequence…`;
+    });
+    status.textContent = `${file.name}: imported ${tour.frames} frames; the memory is being built`;
+    await loadTours();
+    await select(tour.id);
+    return;
+  }
   status.textContent = `creating a tour for ${file.name}…`;
   const tour = await json("/tours", {
     method: "POST", headers: { "Content-Type": "application/json" },
@@ -69,6 +80,32 @@ async function upload(file) {
   status.textContent = `${file.name}: stored; the memory is being built`;
   await loadTours();
   await select(tour.id);
+}
+
+// One request (XMLHttpRequest, for the upload progress); the server imports the sequence with
+// the paper's preprocessing (every 10th frame, blur and association checks).
+function uploadZip(file, progress) {
+  return new Promise((resolve, reject) => {
+    const xhr = new XMLHttpRequest();
+    xhr.open("POST", "/tours");
+    for (const [k, v] of Object.entries(withKey({ "Content-Type": "application/zip" }))) {
+      xhr.setRequestHeader(k, v);
+    }
+    xhr.upload.onprogress = (e) => progress(e.loaded);
+    xhr.onload = () => {
+      let body = null;
+      try { body = JSON.parse(xhr.responseText); } catch (_) { /* not JSON */ }
+      if (xhr.status === 201 && body) resolve(body);
+      else {
+        const err = new Error(body && body.message ? `${xhr.status} ${body.error}: ${body.message}`
+          : `${xhr.status} ${xhr.statusText}`);
+        err.status = xhr.status;
+        reject(err);
+      }
+    };
+    xhr.onerror = () => reject(new Error("the upload failed (connection lost)"));
+    xhr.send(file);
+  });
 }
 
 // Resumable: each chunk starts where the server says it holds; a lost connection is retried

@@ -6,14 +6,16 @@ each step go to $EMQA_SCREENSHOTS (docs/img for the docs), else to the test's tm
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 
 import pytest
 
 from service.settings import DEFAULT_WEIGHTS_DIR
 from sim.world import WorldConfig, write_tour
-from storage.tourfile import read_ground_truth
+from storage.tourfile import read_frames, read_ground_truth
 from tests.service.test_e2e import serve
+from tests.storage.test_tum import write_tum
 
 CHROMIUM = Path("/usr/bin/chromium")
 FLAGS = [
@@ -90,6 +92,20 @@ def test_upload_ask_and_see_the_answer_in_the_browser(tmp_path: Path) -> None:
         page.wait_for_selector("#lightbox:not([hidden])")
         page.screenshot(path=shots / "web-4-frame.png")
         page.click("#lightbox")
+
+        # a zipped TUM RGB-D sequence (made from the tour's first frames) through the page
+        seq = tmp_path / "tum"
+        write_tum(list(read_frames(tour))[:40], seq)
+        archive = tmp_path / "sequence.zip"
+        with zipfile.ZipFile(archive, "w") as zf:
+            for f in sorted(seq.rglob("*")):
+                if f.is_file():
+                    zf.write(f, f"seq/{f.relative_to(seq)}")
+        page.set_input_files("#file", str(archive))
+        page.wait_for_function("document.querySelectorAll('#tours li').length === 2",
+                               timeout=60_000)  # fmt: skip
+        page.wait_for_function("document.body.dataset.tourStatus === 'ready'", timeout=120_000)
+        assert "imported 4 frames" in page.inner_text("#upload-status")  # every 10th of 40
 
         # an API error is shown as the API words it
         page.fill("#question", "where did you see the spaceship?")
