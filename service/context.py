@@ -144,8 +144,12 @@ class ServiceContext:
     def append_part(self, tour_id: str, part: int, tmp: Path) -> PartAck:
         """Validate the received file ``tmp`` and store it as part ``part`` (consumes tmp)."""
         try:
-            tol = self.settings.frame_tolerance_s
-            scan = scan_part(tmp, tolerance_s=tol, max_pose_gap_s=2 * tol)
+            s = self.settings
+            have = self.store.get(tour_id).frames
+            tol = s.frame_tolerance_s
+            scan = scan_part(tmp, tolerance_s=tol, max_pose_gap_s=2 * tol,
+                             max_pixels=s.max_image_pixels,
+                             max_frames=max(0, s.max_frames_per_tour - have))  # fmt: skip
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise

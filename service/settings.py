@@ -44,3 +44,5 @@ class Settings(BaseModel):
     max_page_size: int = Field(default=100, ge=1)
     keys_file: Path | None = None  # None: the embedded single-user mode (service/auth.py)
     max_pending_asks: int = Field(default=64, ge=1)  # more waiting questions answer 503
+    max_frames_per_tour: int = Field(default=100_000, ge=1)
+    max_image_pixels: int = Field(default=1920 * 1080, ge=1)

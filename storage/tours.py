@@ -147,14 +147,23 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def scan_part(path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.04) -> PartScan:
+def scan_part(
+    path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.04,
+    max_pixels: int = 4096 * 4096, max_frames: int = 1 << 30,
+) -> PartScan:  # fmt: skip
     """Read every frame of a part strictly (CRCs checked, any unusable frame refused, images
-    decoded); InvalidTour names the first problem."""
+    decoded, at most ``max_pixels`` an image and ``max_frames`` in all); InvalidTour names the
+    first problem."""
     stamps: list[int] = []
     positions: list[tuple[float, float, float]] = []
     for frame in read_frames(
         path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s
     ):
+        if frame.intr.width * frame.intr.height > max_pixels:
+            raise InvalidTour(f"frame {len(stamps)} is {frame.intr.width}x{frame.intr.height}: "
+                              f"more than the {max_pixels} pixels allowed")  # fmt: skip
+        if len(stamps) >= max_frames:
+            raise InvalidTour(f"the part holds more than the {max_frames} frames allowed")
         if stamps and frame.stamp_ns <= stamps[-1]:
             raise InvalidTour(f"two colour frames at {frame.stamp_ns} ns; stamps must increase")
         stamps.append(frame.stamp_ns)

@@ -103,6 +103,30 @@ def test_an_oversized_part_is_413(tmp_path, tour):
         assert c.get(f"/tours/{tour_id}").json()["parts"] == 0
 
 
+def test_frame_count_and_image_size_limits(tmp_path, tour):
+    """test that a tour past max_frames_per_tour, or frames past max_image_pixels, are refused
+    (422) and nothing of the part is stored."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    settings = make_settings(tmp_path / "d", max_frames_per_tour=20)
+    with TestClient(create_app(settings)) as c:
+        tour_id = c.post("/tours").json()["id"]
+        assert c.post(f"/tours/{tour_id}/frames?part=1", content=tour.parts[0].read_bytes(),
+                      headers=MCAP).status_code == 201  # 16 frames  # fmt: skip
+        r = c.post(f"/tours/{tour_id}/frames?part=2", content=tour.parts[1].read_bytes(),
+                   headers=MCAP)  # fmt: skip
+        assert r.status_code == 422 and "frames allowed" in r.json()["message"]
+        assert c.get(f"/tours/{tour_id}").json()["frames"] == 16
+    with TestClient(create_app(make_settings(tmp_path / "e", max_image_pixels=100))) as c:
+        tour_id = c.post("/tours").json()["id"]
+        r = c.post(f"/tours/{tour_id}/frames?part=1", content=tour.parts[0].read_bytes(),
+                   headers=MCAP)  # fmt: skip
+        assert r.status_code == 422 and "pixels allowed" in r.json()["message"]
+        assert c.get(f"/tours/{tour_id}").json()["parts"] == 0
+
+
 def test_a_wrong_content_type_is_415(client, tour):
     """test that a part sent as text/plain answers 415 naming the accepted types."""
     tour_id = client.post("/tours").json()["id"]
