@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import logging
 import time
 import zlib
@@ -34,7 +35,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models._evalmodels import EGOBUFFER_MODES, Method, Models, RandomSizes, load_models
+from models._evalmodels import (
+    EGOBUFFER_MODES,
+    THRESHOLDS_FILE,
+    Method,
+    Models,
+    RandomSizes,
+    load_models,
+)
 from models.baselines import EgoBuffer, EgoSemSegMap, LangOnly, stitch_chunks
 from models.lingunet import LingUNet
 from models.memory import SceneMemory
@@ -42,6 +50,7 @@ from models.metrics import (
     EgoSampling,
     QuestionScores,
     answer_pixels,
+    mask_scores,
     score_tour,
     summarise,
     to_grid,
@@ -219,8 +228,11 @@ def evaluate_tour(
     config: EvalConfig | None = None,
     timer: _Timer | None = None,
     progress: Progress | None = None,
-) -> dict[Method, list[QuestionScores]]:
-    """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions."""
+    sweep: Sequence[float] | None = None,
+) -> dict:
+    """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions:
+    {method: [QuestionScores]}; with ``sweep``, {threshold: {method: [top-down IoU]}} instead
+    (one ingestion for every threshold)."""
     cfg, timer = config or EvalConfig(), timer or _Timer()
     pipe = models.ingest
     if pipe is None:
@@ -275,8 +287,23 @@ def evaluate_tour(
             batch = []
     if batch:
         run_batch(batch)
+    stitched = stitcher.finish()
+    if sweep is not None:  # top-down IoU per threshold, no egocentric scoring
+        observed = gt.observed_map.astype(bool)
+        truth = [np.isin(gt.instance_map, a) & observed for a in answers]
+        out: dict = {}
+        for t in sweep:
+            at_t = dataclasses.replace(cfg, threshold=t)
+            preds = _topdown_predictions(
+                models, methods, state, gt, texts, q_emb, semseg, stitched, at_t, timer
+            )
+            out[t] = {
+                m: [mask_scores(p, g, observed).iou for p, g in zip(preds[m], truth, strict=True)]
+                for m in methods
+            }
+        return out
     preds = _topdown_predictions(
-        models, methods, state, gt, texts, q_emb, semseg, stitcher.finish(), cfg, timer
+        models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer
     )
     scores = score_tour(
         lambda: _reporting(read_frames(path), progress, f"{label} egocentric", n_frames),
@@ -475,6 +502,44 @@ def evaluate(
         "cpu_s": round(time.process_time() - c0, 2),
         "methods": out,
     }
+
+
+def calibrate(
+    tours: Sequence[str | Path],
+    weights: str | Path,
+    thresholds: Sequence[float] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
+    methods: Sequence[str] = ("Ours+temporal", "Ours", "LangOnly"),
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Answer thresholds chosen on whole (val) tours: the mean top-down IoU of each method at
+    each threshold, and the best; written to ``weights/thresholds.json`` (and ``pipeline.json``
+    ``answer_threshold`` for Ours+temporal) by `write_thresholds`."""
+    models = load_models(weights)
+    _channels_last(models)
+    run = [Method(m) for m in methods if Method(m) in models.heads]
+    ious: dict[float, dict[Method, list[float]]] = {t: {m: [] for m in run} for t in thresholds}
+    for path in tours:
+        got = evaluate_tour(path, models, run, EvalConfig(), progress=progress, sweep=thresholds)
+        for t, per in got.items():
+            for m, v in per.items():
+                ious[t][m] += v
+    table = {m.value: {f"{t:g}": round(float(np.mean(ious[t][m])), 4) for t in thresholds}
+             for m in run}  # fmt: skip
+    best = {m: float(max(v, key=lambda k: (v[k], -abs(float(k) - 0.5)))) for m, v in table.items()}
+    n = len(ious[thresholds[0]][run[0]]) if run else 0
+    return {"tours": [str(t) for t in tours], "questions": n, "iou": table, "best": best}
+
+
+def write_thresholds(weights: str | Path, best: dict[str, float]) -> None:
+    """Store calibrated thresholds with the weights (`load_models` and `Pipeline` read them)."""
+    d = Path(weights)
+    path = d / THRESHOLDS_FILE
+    old = json.loads(path.read_text()) if path.exists() else {}
+    path.write_text(json.dumps({**old, **best}, indent=1) + "\n")
+    if "Ours+temporal" in best and (d / "pipeline.json").is_file():
+        cfg = json.loads((d / "pipeline.json").read_text())
+        cfg["answer_threshold"] = best["Ours+temporal"]
+        (d / "pipeline.json").write_text(json.dumps(cfg, indent=1))
 
 
 def _cell(d: dict[str, Any], key: str) -> str:

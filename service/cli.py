@@ -122,6 +122,25 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from models.evaluate import calibrate, tour_files, write_thresholds
+
+    weights = Path(args.weights) if args.weights else Path(__file__).parents[1] / "weights"
+    with tempfile.TemporaryDirectory(prefix="emqa-cal-") as tmp:
+        cache = Path(args.cache) if args.cache else Path(tmp)
+        progress = _Progresses()
+        tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
+                           progress=progress)  # fmt: skip
+        result = calibrate(tours, weights, progress=progress)
+    print(json.dumps(result, indent=1))
+    if args.write:
+        write_thresholds(weights, result["best"])
+        sys.stderr.write(f"wrote the thresholds to {weights}\n")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from models.pose_noise import PoseNoise
     from models.train import STAGES, train
@@ -443,6 +462,16 @@ def _parser() -> argparse.ArgumentParser:
         help="none | independent:K | drift[:K]: noisy poses build the memory",
     )
     ev.set_defaults(func=_cmd_eval)
+
+    cal = sub.add_parser("calibrate", help="answer thresholds from whole val tours")
+    cal.add_argument("--split", choices=("train", "val", "test"), default="val")
+    cal.add_argument("--houses", type=int, default=2)
+    cal.add_argument("--seed-base", type=int, default=500)
+    cal.add_argument("--max-frames", type=int, default=800)
+    cal.add_argument("--weights", default=None, help="weights folder (default: the repo's)")
+    cal.add_argument("--cache", default=None, help="keep / reuse the tours here")
+    cal.add_argument("--write", action="store_true", help="store the best with the weights")
+    cal.set_defaults(func=_cmd_calibrate)
 
     bp = sub.add_parser("bench", help="ingest and ask speed, memory size (and: bench sim)")
     bp.add_argument("--quick", action="store_true", help="a small run, about a minute")

@@ -214,3 +214,27 @@ def test_pose_noise_changes_the_memory_not_the_truth(tiny_tour, tiny_result) -> 
     a = noisy["methods"]["SMNetDecoder"]["topdown"]
     b = tiny_result["methods"]["SMNetDecoder"]["topdown"]
     assert a != b  # the noisy memory answers differently
+
+
+def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, tmp_path) -> None:
+    """test that evaluate_tour's sweep gives each method's top-down IoU per question at each
+    threshold, and that write_thresholds stores them where the loaders read them."""
+    import json
+
+    from models._evalmodels import load_models
+    from models.evaluate import evaluate_tour, write_thresholds
+
+    models = load_models(None, random_init=True, sizes=TINY_SIZES)
+    methods = [Method.OURS_TEMPORAL, Method.LANG_ONLY]
+    got = evaluate_tour(tiny_tour, models, methods, sweep=(0.0001, 0.5, 0.9999))
+    n = len(read_ground_truth(tiny_tour).questions)
+    assert set(got) == {0.0001, 0.5, 0.9999}
+    for per in got.values():
+        assert set(per) == set(methods) and all(len(v) == n for v in per.values())
+        assert all(0.0 <= x <= 1.0 for v in per.values() for x in v)
+    assert got[0.0001][Method.OURS_TEMPORAL] != got[0.9999][Method.OURS_TEMPORAL]
+    (tmp_path / "pipeline.json").write_text(json.dumps({"use_temporal": True}))
+    write_thresholds(tmp_path, {"Ours+temporal": 0.7, "Ours": 0.6})
+    assert json.loads((tmp_path / "thresholds.json").read_text()) == {"Ours+temporal": 0.7,
+                                                                      "Ours": 0.6}  # fmt: skip
+    assert json.loads((tmp_path / "pipeline.json").read_text())["answer_threshold"] == 0.7

@@ -31,13 +31,29 @@ def _free_port() -> int:
 
 
 @contextmanager
-def serve(data_dir: Path, weights_dir: Path, threshold: float = 1e-4) -> Iterator[httpx.Client]:
+def serve(
+    data_dir: Path, weights_dir: Path, threshold: float | None = 1e-4
+) -> Iterator[httpx.Client]:
     """`emqa serve` in a subprocess; yields a client once /health answers. Without weights
-    the tiny untrained models answer; the low threshold keeps the masks non-empty."""
+    the tiny untrained models answer; the low threshold keeps the masks non-empty (None: the
+    threshold calibrated with the weights)."""
     port = _free_port()
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--data-dir",
-           str(data_dir), "--weights-dir", str(weights_dir), "--random-init-preset", "tiny",
-           "--answer-threshold", str(threshold)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--data-dir",
+        str(data_dir),
+        "--weights-dir",
+        str(weights_dir),
+        "--random-init-preset",
+        "tiny",
+    ]
+    if threshold is not None:
+        cmd += ["--answer-threshold", str(threshold)]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)  # fmt: skip
@@ -123,7 +139,7 @@ def _check_iou_with_shipped_weights(tmp_path: Path, tour, gt) -> None:
     from tests.service._tours import iou_on_grid
 
     port_data = tmp_path / "trained"
-    with serve(port_data, DEFAULT_WEIGHTS_DIR, threshold=0.5) as client:
+    with serve(port_data, DEFAULT_WEIGHTS_DIR, threshold=None) as client:
         tour_id = client.post("/tours", content=tour.whole.read_bytes(), headers=MCAP).json()["id"]
         _wait_ready(client, tour_id)
         ious = []
@@ -135,4 +151,5 @@ def _check_iou_with_shipped_weights(tmp_path: Path, tour, gt) -> None:
             geom = MapGeometry(*td["origin_m"], td["cell_m"], td["rows"], td["cols"])
             truth = np.isin(gt.instance_map, q["answer_instances"]) & gt.observed_map
             ious.append(iou_on_grid(pred, geom, truth, gt.geom))
+    print(f"mean top-down IoU with the shipped weights: {np.mean(ious):.4f} over {len(ious)}")
     assert float(np.mean(ious)) >= MIN_MEAN_IOU, ious

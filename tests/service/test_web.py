@@ -46,7 +46,7 @@ def test_upload_ask_and_see_the_answer_in_the_browser(tmp_path: Path) -> None:
     write_tour(7, tour, "test", WorldConfig(), max_frames=150)
     gt = read_ground_truth(tour)
     assert gt is not None and gt.questions
-    server = serve(tmp_path / "data", DEFAULT_WEIGHTS_DIR, threshold=0.5)
+    server = serve(tmp_path / "data", DEFAULT_WEIGHTS_DIR, threshold=None)
     with server as api, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS, headless=True)
         page = browser.new_page(viewport={"width": 1280, "height": 900})
