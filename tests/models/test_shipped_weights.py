@@ -7,9 +7,10 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights: Ours+temporal 0.053, SMNetDecoder
-# 0.043 over 22 questions (docs/models.md); the bounds leave a margin below that
-MIN_TOPDOWN_IOU = {"Ours+temporal": 0.03, "SMNetDecoder": 0.02}
+# measured with these very settings for the shipped weights: Ours+temporal 0.155, SMNetDecoder
+# 0.164 over 22 questions (docs/models.md); the bounds leave a margin below that (the weights
+# before them measured 0.053 and 0.043)
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.10, "SMNetDecoder": 0.10}
 
 pytestmark = pytest.mark.skipif(
     not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"

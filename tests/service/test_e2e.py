@@ -20,8 +20,9 @@ from tests.service._helpers import MCAP
 
 ROOT = Path(__file__).resolve().parents[2]
 # With the shipped weights the answers must reach this mean top-down IoU on the ground-truth
-# questions of the 48-frame test tour; measured 0.063 for the weights of docs/models.md.
-MIN_MEAN_IOU = 0.03
+# questions of a held-out 200-frame tour (test split, seed 1001) served over HTTP; measured
+# 0.100 (17 questions) for the weights of docs/models.md.
+MIN_MEAN_IOU = 0.06
 
 
 def _free_port() -> int:
@@ -125,11 +126,18 @@ def test_a_tour_in_parts_answers_the_same_after_a_restart(tmp_path, tour):
     for a, b in zip(first, again, strict=True):
         assert (a["topdown"], a["instances"]) == (b["topdown"], b["instances"])
     if (DEFAULT_WEIGHTS_DIR / "pipeline.json").is_file():
-        _check_iou_with_shipped_weights(tmp_path, tour, gt)
+        _check_iou_with_shipped_weights(tmp_path)
 
 
-def _check_iou_with_shipped_weights(tmp_path: Path, tour, gt) -> None:
-    """With the repository's trained weights: the mean IoU of the top-down answers."""
+def _check_iou_with_shipped_weights(tmp_path: Path) -> None:
+    """With the repository's trained weights, at their calibrated threshold: the mean IoU of
+    the top-down answers on a held-out 320x240 tour (the weights' frame size)."""
+    from sim.world import WorldConfig, write_tour
+
+    whole = tmp_path / "heldout.mcap"
+    write_tour(1001, whole, "test", WorldConfig(), max_frames=200)
+    gt = read_ground_truth(whole)
+    assert gt is not None and gt.questions
     import base64
 
     import cv2
@@ -140,7 +148,7 @@ def _check_iou_with_shipped_weights(tmp_path: Path, tour, gt) -> None:
 
     port_data = tmp_path / "trained"
     with serve(port_data, DEFAULT_WEIGHTS_DIR, threshold=None) as client:
-        tour_id = client.post("/tours", content=tour.whole.read_bytes(), headers=MCAP).json()["id"]
+        tour_id = client.post("/tours", content=whole.read_bytes(), headers=MCAP).json()["id"]
         _wait_ready(client, tour_id)
         ious = []
         for q in gt.questions:
