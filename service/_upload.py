@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 from starlette.requests import Request
@@ -10,7 +11,14 @@ from starlette.requests import Request
 from service.errors import BodyTimeout, UnsupportedMediaType
 from storage.exceptions import PartTooLarge
 
-__all__ = ["MCAP_TYPES", "media_type", "receive_bytes", "receive_to_file", "require_mcap"]
+__all__ = [
+    "MCAP_TYPES",
+    "body_chunks",
+    "media_type",
+    "receive_bytes",
+    "receive_to_file",
+    "require_mcap",
+]
 
 MCAP_TYPES = ("application/octet-stream", "application/x-mcap", "application/mcap")
 
@@ -31,6 +39,21 @@ def _declared_length(request: Request, max_bytes: int) -> None:
         raise PartTooLarge(max_bytes, int(declared))
 
 
+async def body_chunks(request: Request, idle_s: float) -> AsyncIterator[bytes]:
+    """The body's chunks as they arrive; BodyTimeout (408) when none comes for ``idle_s``."""
+    chunks = request.stream().__aiter__()
+    received = 0
+    while True:
+        try:
+            chunk = await asyncio.wait_for(chunks.__anext__(), idle_s)
+        except StopAsyncIteration:
+            return
+        except TimeoutError:
+            raise BodyTimeout(idle_s, received) from None
+        received += len(chunk)
+        yield chunk
+
+
 async def receive_to_file(request: Request, path: Path, max_bytes: int, idle_s: float) -> int:
     """Write the body to ``path`` chunk by chunk; 413 past ``max_bytes``, 408 when no chunk
     arrives for ``idle_s``. The file is removed on any error. Returns the byte count."""
@@ -38,14 +61,7 @@ async def receive_to_file(request: Request, path: Path, max_bytes: int, idle_s: 
     n = 0
     try:
         with open(path, "wb") as f:
-            chunks = request.stream().__aiter__()
-            while True:
-                try:
-                    chunk = await asyncio.wait_for(chunks.__anext__(), idle_s)
-                except StopAsyncIteration:
-                    break
-                except TimeoutError:
-                    raise BodyTimeout(idle_s, n) from None
+            async for chunk in body_chunks(request, idle_s):
                 n += len(chunk)
                 if n > max_bytes:
                     raise PartTooLarge(max_bytes, n)
@@ -60,14 +76,8 @@ async def receive_bytes(request: Request, max_bytes: int, idle_s: float) -> byte
     """A small body (JSON) in memory, with the same limits."""
     _declared_length(request, max_bytes)
     data = bytearray()
-    chunks = request.stream().__aiter__()
-    while True:
-        try:
-            chunk = await asyncio.wait_for(chunks.__anext__(), idle_s)
-        except StopAsyncIteration:
-            return bytes(data)
-        except TimeoutError:
-            raise BodyTimeout(idle_s, len(data)) from None
+    async for chunk in body_chunks(request, idle_s):
         data += chunk
         if len(data) > max_bytes:
             raise PartTooLarge(max_bytes, len(data))
+    return bytes(data)

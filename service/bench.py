@@ -18,21 +18,18 @@ import contextlib
 import json
 import os
 import platform
-import socket
-import subprocess
-import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
-import httpx
 import numpy as np
 import torch
 
 from models.memory import SceneMemory
 from models.pipeline import Pipeline
 from models.temporal import TemporalState
+from service._local_server import local_server
 from service._plot import line_chart
 from service.answers import png_base64, regions
 from service.engine import _frames
@@ -142,40 +139,6 @@ def ingest_reference(pipe: Pipeline, frames: list[TourFrame], decode_s: float) -
             "model_ms": round(1000 * t_model / len(frames), 2)}  # fmt: skip
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextlib.contextmanager
-def _server(data_dir: Path, weights_dir: Path | None, log: Path) -> Iterator[httpx.Client]:
-    port = _free_port()
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--data-dir",
-           str(data_dir)]  # fmt: skip
-    if weights_dir is not None:
-        cmd += ["--weights-dir", str(weights_dir)]
-    with open(log, "wb") as logf:
-        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT)
-        try:
-            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120.0) as client:
-                deadline = time.monotonic() + 120
-                while True:
-                    with contextlib.suppress(httpx.TransportError):
-                        if client.get("/health").status_code == 200:
-                            break
-                    if proc.poll() is not None or time.monotonic() > deadline:
-                        raise RuntimeError(f"the server did not start; see {log}")
-                    time.sleep(0.2)
-                yield client
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-
-
 def ingest_http(
     frames: list[TourFrame], weights_dir: Path | None, part_frames: int, work: Path
 ) -> dict:
@@ -188,7 +151,10 @@ def ingest_http(
             for f in frames[lo : lo + part_frames]:
                 w.write_frame(f)
         parts.append(path)
-    with _server(work / "data", weights_dir, work / "server.log") as client:
+    args = ["--data-dir", str(work / "data")]
+    if weights_dir is not None:
+        args += ["--weights-dir", str(weights_dir)]
+    with local_server(args, work / "server.log") as client:
         tid = client.post("/tours", json={"name": "bench"}).json()["id"]
         t0 = time.perf_counter()
         for k, path in enumerate(parts, start=1):

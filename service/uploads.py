@@ -11,7 +11,6 @@ upload is gone).
 
 from __future__ import annotations
 
-import asyncio
 import os
 import re
 from dataclasses import dataclass
@@ -19,7 +18,8 @@ from pathlib import Path
 
 from starlette.requests import Request
 
-from service.errors import BadHeader, BodyTimeout, UploadConflict
+from service._upload import body_chunks
+from service.errors import BadHeader, UploadConflict
 from storage._durable import fsync_dir
 from storage.exceptions import PartTooLarge
 
@@ -87,15 +87,8 @@ async def receive_chunk(
     path.parent.mkdir(parents=True, exist_ok=True)
     n = offset
     with open(path, "ab") as f:
-        chunks = request.stream().__aiter__()
         try:
-            while True:
-                try:
-                    chunk = await asyncio.wait_for(chunks.__anext__(), idle_s)
-                except StopAsyncIteration:
-                    break
-                except TimeoutError:
-                    raise BodyTimeout(idle_s, n - offset) from None
+            async for chunk in body_chunks(request, idle_s):
                 if n + len(chunk) > length:
                     raise UploadConflict(
                         f"the chunk runs past Upload-Length {length} (at {n + len(chunk)})", n

@@ -4,9 +4,6 @@ tour streamed in parts, its ground-truth questions asked, the server restarted, 
 from __future__ import annotations
 
 import os
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -14,6 +11,7 @@ from pathlib import Path
 
 import httpx
 
+from service._local_server import local_server
 from service.settings import DEFAULT_WEIGHTS_DIR
 from storage.tourfile import read_ground_truth
 from tests.service._helpers import MCAP
@@ -25,12 +23,6 @@ ROOT = Path(__file__).resolve().parents[2]
 MIN_MEAN_IOU = 0.06
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def serve(
     data_dir: Path, weights_dir: Path, threshold: float | None = 1e-4
@@ -38,46 +30,15 @@ def serve(
     """`emqa serve` in a subprocess; yields a client once /health answers. Without weights
     the tiny untrained models answer; the low threshold keeps the masks non-empty (None: the
     threshold calibrated with the weights)."""
-    port = _free_port()
-    cmd = [
-        sys.executable,
-        "-m",
-        "service.cli",
-        "serve",
-        "--port",
-        str(port),
-        "--data-dir",
-        str(data_dir),
-        "--weights-dir",
-        str(weights_dir),
-        "--random-init-preset",
-        "tiny",
-    ]
+    args = ["--data-dir", str(data_dir), "--weights-dir", str(weights_dir),
+            "--random-init-preset", "tiny"]  # fmt: skip
     if threshold is not None:
-        cmd += ["--answer-threshold", str(threshold)]  # fmt: skip
+        args += ["--answer-threshold", str(threshold)]
+    data_dir.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)  # fmt: skip
-    try:
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as client:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if client.get("/health").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-                assert time.monotonic() < deadline, "the server did not start in 60 s"
-                time.sleep(0.1)
-            yield client
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    with local_server(args, data_dir.parent / f"{data_dir.name}-server.log", 60.0, ROOT,
+                      env) as client:  # fmt: skip
+        yield client
 
 
 def _wait_ready(client: httpx.Client, tour_id: str) -> dict:
