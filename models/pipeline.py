@@ -124,6 +124,8 @@ def egocentric_lookup(
 class Pipeline:
     """Encoder + memory model + LingUNet + question encoder, in eval mode (see module doc)."""
 
+    fast: bool  # the fast path is on (`set_fast`)
+
     def __init__(
         self,
         encoder: RGBDEncoder,
@@ -147,7 +149,6 @@ class Pipeline:
         self.memory_model = memory_model.eval()
         self.lingunet = lingunet.eval()
         self.question_encoder = question_encoder.eval()
-        self.fast = True
         self.set_fast(True)
 
     def set_fast(self, fast: bool) -> Pipeline:
