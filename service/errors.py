@@ -13,6 +13,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.routing import Match, Route
 
 from models.question import QuestionError
 from storage.exceptions import (
@@ -156,9 +157,16 @@ def install_error_handlers(app: FastAPI) -> None:
     async def http(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
         message = str(exc.detail)
+        headers = dict(exc.headers or {})
         if exc.status_code == 404 and message == "Not Found":
             message = f"no route {request.method} {request.url.path}"
-        return _body("HTTPException", message, exc.status_code)
+        if exc.status_code == 405:  # every method of the path (Starlette names one route's)
+            allowed = sorted({m for r in request.app.routes if isinstance(r, Route)
+                              and r.matches(request.scope)[0] is not Match.NONE
+                              for m in (r.methods or ())})  # fmt: skip
+            headers["Allow"] = ", ".join(allowed)
+            message = f"{request.method} is not allowed on {request.url.path}; use {allowed}"
+        return _body("HTTPException", message, exc.status_code, headers=headers)
 
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)

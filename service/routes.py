@@ -121,7 +121,7 @@ def health(ctx: Ctx, request: Request) -> Health:
     "/tours", status_code=201, response_model=TourOut, summary="create a tour",
     description="A JSON body (or none) creates an empty tour; an MCAP body "
     "(application/octet-stream, streamed) creates the tour with it as part 1.",
-    openapi_extra={"requestBody": _CREATE_BODY}, responses=_errors(409, 413, 415, 422),
+    openapi_extra={"requestBody": _CREATE_BODY}, responses=_errors(400, 403, 409, 413, 415, 422),
 )  # fmt: skip
 async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut:
     s = ctx.settings
@@ -201,7 +201,7 @@ async def append_part(
 
 @router.get("/tours", response_model=TourPage, summary="list tours (paged, oldest first)")
 def list_tours(
-    ctx: Ctx, request: Request, offset: Annotated[int, Query(ge=0)] = 0,
+    ctx: Ctx, request: Request, offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
 ) -> TourPage:  # fmt: skip
     return ctx.list_tours(offset, min(limit, ctx.settings.max_page_size), _tenant(request))
@@ -220,7 +220,7 @@ def delete_tour(ctx: Ctx, tour_id: TourId) -> Response:
 
 @router.post(
     "/tours/{tour_id}/ask", response_model=AskResponse, summary="ask a question",
-    responses=_errors(404, 409, 422),
+    responses=_errors(400, 404, 409, 422),
 )  # fmt: skip
 def ask(ctx: Ctx, tour_id: TourId, body: AskRequest) -> AskResponse:
     return ctx.ask(tour_id, body)
@@ -303,9 +303,12 @@ def get_upload(ctx: Ctx, tour_id: TourId, part: Part) -> UploadStatus:
     "when answered. The chunk that completes the part stores it as `POST /tours/{id}/frames` "
     "would (201, with `ack`); a bad file is refused then (422) and its upload removed. A wrong "
     "offset answers 409 with the server's offset in `detail` and in `Upload-Offset`.",
-    openapi_extra={"requestBody": _MCAP_BODY},
+    openapi_extra={"requestBody": _MCAP_BODY, "parameters": [
+        {"name": h, "in": "header", "required": True,
+         "schema": {"type": "integer", "minimum": 1 if h == "Upload-Length" else 0}}
+        for h in ("Upload-Length", "Upload-Offset")]},
     responses={201: {"model": UploadStatus, "description": "the part is complete and stored"},
-               **_errors(404, 408, 409, 413, 415, 422)},
+               **_errors(400, 404, 408, 409, 413, 415, 422)},
 )  # fmt: skip
 async def patch_upload(
     ctx: Ctx, request: Request, response: Response, tour_id: TourId, part: Part

@@ -52,7 +52,7 @@ def upload_state(tour_dir: Path, part: int) -> UploadState:
 
 def _header_int(request: Request, name: str) -> int:
     raw = request.headers.get(name)
-    if raw is None or not raw.isdigit() or len(raw) > 15:
+    if raw is None or not raw.isdigit() or len(raw) > 16:
         raise BadHeader(name, raw, "a non-negative integer")
     return int(raw)
 
