@@ -56,6 +56,9 @@ class MemoryEmpty(ServiceError):
 
 class FrameOutOfRange(ServiceError):
     def __init__(self, frames: list[int], n_frames: int, limit: int) -> None:
+        if n_frames == 0:
+            super().__init__(f"frames {frames} asked, but the tour has no frames yet")
+            return
         super().__init__(
             f"frames {frames} not all in 0..{n_frames - 1} (the frames in memory), "
             f"or more than {limit} asked"

@@ -315,6 +315,21 @@ function openFrame(source) {
   $("lightbox").hidden = false;
 }
 
+// The export carries the key like every call, so it is fetched, then saved from a blob URL.
+async function exportTour(id) {
+  $("export").disabled = true;
+  try {
+    const blob = await (await api(`/tours/${id}/export.mcap`)).blob();
+    const a = document.createElement("a");
+    a.href = URL.createObjectURL(blob);
+    a.download = `${id}-emqa.mcap`;
+    a.click();
+    URL.revokeObjectURL(a.href);
+  } finally {
+    $("export").disabled = false;
+  }
+}
+
 // --- wiring ----------------------------------------------------------------------------------
 function init() {
   const key = $("api-key");
@@ -340,6 +355,7 @@ function init() {
   drop.ondragleave = () => drop.classList.remove("over");
   drop.ondrop = (e) => { e.preventDefault(); drop.classList.remove("over"); take(e.dataTransfer.files); };
   $("refresh").onclick = () => loadTours().catch(showError);
+  $("export").onclick = () => exportTour(current).catch(showError);
   $("ask").onsubmit = (e) => { e.preventDefault(); ask($("question").value).catch(showError); };
   $("lightbox").onclick = () => { $("lightbox").hidden = true; };
   window.onresize = placeOverlay;

@@ -93,6 +93,13 @@ def test_upload_ask_and_see_the_answer_in_the_browser(tmp_path: Path) -> None:
         page.screenshot(path=shots / "web-4-frame.png")
         page.click("#lightbox")
 
+        # the export downloads an MCAP file (the key, if any, goes with it)
+        with page.expect_download(timeout=60_000) as dl:
+            page.click("#export")
+        saved = tmp_path / "export.mcap"
+        dl.value.save_as(saved)
+        assert saved.read_bytes()[:8] == b"\x89MCAP0\r\n"
+
         # a zipped TUM RGB-D sequence (made from the tour's first frames) through the page
         seq = tmp_path / "tum"
         write_tum(list(read_frames(tour))[:40], seq)
