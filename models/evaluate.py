@@ -363,7 +363,7 @@ def _topdown_predictions(
         with timer.time(m):
             head = models.heads[m]
             if m in (Method.OURS, Method.OURS_TEMPORAL) and cfg.fast:
-                probs = torch.cat([head.set_fast(True).answer_many(state, texts[i : i + 8])
+                probs = torch.cat([head.answer_many(state, texts[i : i + 8])
                                    for i in range(0, len(texts), 8)])  # fmt: skip
                 pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
             elif m in (Method.OURS, Method.OURS_TEMPORAL):

@@ -32,7 +32,7 @@ from models.temporal import TemporalState
 from service._local_server import local_server
 from service._plot import line_chart
 from service.answers import png_base64, regions
-from service.engine import _frames
+from service.engine import MemoryEngine, _frames
 from sim.world import WorldConfig, write_tour
 from storage.conventions import CATEGORIES, MapGeometry
 from storage.tourfile import TourFrame, TourWriter, read_frames
@@ -236,13 +236,12 @@ def bench_ask(pipe: Pipeline, sizes: tuple[int, ...], reps: int) -> dict:
     return out
 
 
-def memory_size(pipe: Pipeline, state: SceneMemory, work: Path) -> dict:
-    """RAM and disk MB per 100 m² of observed floor."""
+def memory_size(state: SceneMemory, work: Path, quant: int) -> dict:
+    """RAM and disk MB per 100 m² of observed floor (the file written with ``quant``)."""
     area_m2 = float(state.observed.sum()) * state.geom.cell_m**2
-    ram = sum(x.numel() * x.element_size()
-              for x in (state.features, state.observed, state.temporal.bits))  # fmt: skip
+    ram = MemoryEngine.nbytes(state)
     path = work / "size.safetensors"
-    state.save(path, quant=pipe.cfg.memory_quant if pipe.fast else 0)
+    state.save(path, quant=quant)
     disk = path.stat().st_size
     k = 100.0 / area_m2 / 2**20
     return {"observed_m2": round(area_m2, 1), "ram": round(ram * k, 2), "disk": round(disk * k, 2)}
@@ -279,9 +278,8 @@ def run_bench(
             ask_ref = bench_ask(pipe, sizes, 3 if quick else 6)
         finally:
             pipe.set_fast(True)
-        mem = memory_size(pipe, fast["state"], work)
-        mem_ref = memory_size(pipe.set_fast(False), fast["state"], work)
-        pipe.set_fast(True)
+        mem = memory_size(fast["state"], work, pipe.cfg.memory_quant)
+        mem_ref = memory_size(fast["state"], work, quant=0)  # the fp32 file
     half = next(s for n, s in fast["curve"] if n >= len(frames) // 2)
     result = {
         "machine": {**_machine(), "dtype": "bfloat16 autocast (fast), float32 (reference)"},

@@ -46,7 +46,7 @@ def test_ask_and_memory_figures(tmp_path) -> None:
         assert v["n"] == 3 and 0 < v["p50"] <= v["p99"] and v["cold_ms"] > 0
         assert v["batch8_speedup"] > 0
     state = synthetic_memory(pipe, 64)
-    mem = memory_size(pipe, state, tmp_path)
+    mem = memory_size(state, tmp_path, pipe.cfg.memory_quant)
     assert mem["observed_m2"] == round(float(state.observed.sum()) * 0.02**2, 1)
     assert 0 < mem["disk"] < mem["ram"]
 
