@@ -10,6 +10,15 @@ empty map surrounds it (instance norm would change every answer as the map grows
 
 The encoder depends on the memory only, so `LingUNet.answer_batch` runs it once for all the
 questions about one memory; the per-question part (text kernels + decoder) is batched.
+
+Inference on one shared encoding takes `_decode_taps`, the same function computed differently
+(equal in fp32 up to rounding; tested): each question's 1x1 text kernel is folded into the
+weights of the layer that reads its skip, so the skip is never materialised; each stride-2
+transposed conv is one matrix product per tap followed by four phase sums, and the
+half-resolution part stays split in those four phases until the 1-channel logits. On the
+2-core CPU this halves a question's decoder time (bf16, 500x500 map: 15 -> 8 ms), mostly by
+moving less memory. Questions go through it one at a time: every part of it is per question
+and memory-bound, and batches only spill the caches (8 together measured 1.4x slower).
 """
 
 from __future__ import annotations
@@ -87,9 +96,16 @@ class LingUNet(nn.Module, Checkpointable):
         return feats
 
     def decode(
-        self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int]
+        self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int], taps: bool = False
     ) -> torch.Tensor:
-        """enc: `encode`'s levels with batch 1 (shared) or Q; q: (Q, q_dim) -> logits (Q, H, W)."""
+        """enc: `encode`'s levels with batch 1 (shared) or Q; q: (Q, q_dim) -> logits (Q, H, W).
+
+        ``taps``: compute it as `_decode_taps` where that applies (one shared encoding,
+        ``out_stride`` 2, no autograd), one question at a time."""
+        if taps and enc[0].shape[0] == 1 and self.config.out_stride == 2:
+            if not torch.is_grad_enabled():
+                return torch.cat([self._decode_taps(enc, q[i : i + 1], size)
+                                  for i in range(len(q))])  # fmt: skip
         c = self.config.width
         qn = F.normalize(q, dim=-1)  # (Q, q_dim), L2-normalised as the appendix
         skips = []
@@ -111,6 +127,56 @@ class LingUNet(nn.Module, Checkpointable):
                                    align_corners=False)  # fmt: skip
         return logits[:, 0]  # (Q, H, W)
 
+    def _decode_taps(
+        self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int]
+    ) -> torch.Tensor:
+        """`decode` for one shared encoding and ``out_stride`` 2, without autograd (module doc).
+
+        Works channels-last, in the dtype of ``enc`` (autocast off: the kernels are folded in
+        fp32, then cast): levels as (h, w, c) matrices."""
+        with torch.autocast("cpu", enabled=False):
+            return self._decode_taps_fp(enc, q, size)
+
+    def _decode_taps_fp(
+        self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int]
+    ) -> torch.Tensor:
+        c, nq = self.config.width, q.shape[0]
+        dt = enc[0].dtype
+        qn = F.normalize(q.float(), dim=-1)
+        k1, k2, k3 = (fc(qn).view(nq, c, c) for fc in self.text_kernels)  # (Q, out, in)
+        f1, f2, f3 = (e[0].permute(1, 2, 0) for e in enc)  # (h, w, c) each
+        (h1, w1), (h2, w2), (h3, w3) = (f.shape[:2] for f in (f1, f2, f3))
+        # dec[0] on k3 f3: the kernel folded into the taps; columns (ky, kx, question, out)
+        wt0 = torch.einsum("qij,iokl->jklqo", k3, self.dec[0].weight).reshape(c, -1).to(dt)
+        g0 = (f3.reshape(-1, c) @ wt0).view(h3, w3, 3, 3, nq * c)
+        x = _phases(g0).permute(0, 2, 1, 3, 4).reshape(2 * h3, 2 * w3, nq, c)[:h2, :w2]
+        x = F.leaky_relu(x + self.dec[0].bias.to(dt), 0.1)  # (h2, w2, Q, c)
+        # dec[1] on [x, k2 f2]: x's taps plus f2's through the folded kernels
+        wt1 = self.dec[1].weight  # (2c, c, 3, 3): (in, out, ky, kx)
+        wx = wt1[:c].permute(0, 2, 3, 1).reshape(c, 9 * c).to(dt)  # columns (ky, kx, out)
+        ws = torch.einsum("qij,iokl->jqklo", k2, wt1[c:]).reshape(c, -1).to(dt)
+        g1 = (x.reshape(-1, c) @ wx).view(h2, w2, nq, 9 * c)
+        g1 = g1 + (f2.reshape(-1, c) @ ws).view(h2, w2, nq, 9 * c)
+        g1 = g1.view(h2, w2, nq, 3, 3, c).permute(0, 1, 3, 4, 2, 5).reshape(h2, w2, 3, 3, -1)
+        z = F.leaky_relu(_phases(g1) + self.dec[1].bias.to(dt).repeat(nq), 0.1)
+        # head on [z, k1 f1], f1 split into the same four phases: (h2, w2, py, px, c)
+        w_head = self.head[0].weight[:, :, 0, 0]  # (head_dim, 2c)
+        hd = w_head.shape[0]
+        wz = w_head[:, :c].t().to(dt)  # (c, head_dim)
+        wf = torch.einsum("qij,hi->jqh", k1, w_head[:, c:]).reshape(c, -1).to(dt)
+        f1p = F.pad(f1, (0, 0, 0, 2 * w2 - w1, 0, 2 * h2 - h1))
+        f1p = f1p.view(h2, 2, w2, 2, c).permute(0, 2, 1, 3, 4).reshape(-1, c)
+        y = (z.reshape(-1, c) @ wz).view(h2, w2, 2, 2, nq, hd)
+        y = y + (f1p @ wf).view(h2, w2, 2, 2, nq, hd) + self.head[0].bias.to(dt)
+        y = F.leaky_relu(y, 0.1)
+        logits = (y.reshape(-1, hd) @ self.head[2].weight.view(1, hd).t().to(dt)).view(
+            h2, w2, 2, 2, nq
+        )
+        logits = logits.permute(4, 0, 2, 1, 3).reshape(nq, 1, 2 * h2, 2 * w2)[..., :h1, :w1]
+        logits = logits.float() + self.head[2].bias.float()
+        logits = F.interpolate(logits, size=tuple(size), mode="bilinear", align_corners=False)
+        return logits[:, 0]  # (Q, H, W)
+
     def forward(self, memory: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """memory: (B, in_channels, H, W), q: (B, q_dim) -> logits (B, H, W); a question a map."""
         return self.decode(self.encode(memory), q, (memory.shape[-2], memory.shape[-1]))
@@ -125,3 +191,23 @@ class LingUNet(nn.Module, Checkpointable):
         if memory.shape[0] != 1:
             raise ValueError(f"answer_batch takes one memory, got a batch of {memory.shape[0]}")
         return self.decode(self.encode(memory), q, (memory.shape[-2], memory.shape[-1]))
+
+
+def _phases(g: torch.Tensor) -> torch.Tensor:
+    """The four output phases of a 3x3, stride-2, padding-1 transposed conv from its taps.
+
+    g: (h, w, 3, 3, C), the input times each tap's weights -> (h, w, py, px, C): output pixel
+    (2m + py, 2n + px). Output row 2m takes tap 1 at input row m; row 2m + 1 takes tap 2 at m
+    and tap 0 at m + 1 (zero past the last row); columns alike."""
+    h, w = g.shape[:2]
+    p = g.new_empty(h, w, 2, 2, g.shape[-1])
+    p[:, :, 0, 0] = g[:, :, 1, 1]
+    p[:, :, 0, 1] = g[:, :, 1, 2]
+    p[:, :-1, 0, 1] += g[:, 1:, 1, 0]
+    p[:, :, 1, 0] = g[:, :, 2, 1]
+    p[:-1, :, 1, 0] += g[1:, :, 0, 1]
+    p[:, :, 1, 1] = g[:, :, 2, 2]
+    p[:, :-1, 1, 1] += g[:, 1:, 2, 0]
+    p[:-1, :, 1, 1] += g[1:, :, 0, 2]
+    p[:-1, :-1, 1, 1] += g[1:, 1:, 0, 0]
+    return p

@@ -313,7 +313,7 @@ class Pipeline:
             return out
         (r0, r1, c0, c1), enc, obs = prep
         with self._autocast():
-            logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0))
+            logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0), taps=True)
         out[:, r0:r1, c0:c1] = torch.sigmoid(logits.float()) * obs
         return out
 

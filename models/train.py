@@ -7,7 +7,9 @@ Stages (each resumable: its state is saved every few minutes under ``OUT/.train/
    CE masked by the observed cells against the ground-truth top-down map.
 3. ``qa``: LingUNet + question LSTM on the short tours' questions, focal loss (gamma 2), Adam
    lr 2e-4, weight decay 4e-4, gradient accumulation 4 (the appendix); three heads trained side by
-   side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly.
+   side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly. After
+   ``QA_LONG_FROM_MINUTES``, three steps in four go to longer windows (100-400 steps on
+   320-512-cell crops), closer to the whole tours the heads answer about in service.
 
 Data: ``DATA/train/*.mcap`` (and ``DATA/val/*.mcap`` for the figures), made by
 ``emqa sim dataset``. Output: a weights folder that ``Pipeline.from_dir`` loads, plus ``ours/``
@@ -52,6 +54,9 @@ SHORT_LEN = 20
 # answer thresholds tried on the val short tours; the best one ships with each head
 CALIBRATION_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 CROP = 250
+# the qa stage's second phase: (steps, crop cells) windows closer to whole tours
+QA_LONG_WINDOWS = ((100, 320), (200, 400), (400, 512))
+QA_LONG_FROM_MINUTES = 25.0
 
 
 class _Stage:
@@ -243,31 +248,40 @@ def train_encoder(
 # --- stage 2: memory ------------------------------------------------------------------------
 
 
-def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder):
-    """Encoder features of a short tour's frames, and its ground-truth semantic crop."""
+def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder, chunk: int = 40):
+    """Encoder features of a short tour's frames (``chunk`` frames a pass), and its
+    ground-truth semantic crop."""
     idx = np.arange(t.start, t.start + t.length)
     rgb, depth = house.tensors(idx)
     with torch.no_grad(), _autocast():
-        feats = encoder(rgb, depth)[1].float()  # (T, feat_dim, h, w)
-    sem = np.zeros((CROP, CROP), np.int64)
-    g = house.gt.semantic_map[t.row0 : t.row0 + CROP, t.col0 : t.col0 + CROP]
+        feats = torch.cat([encoder(rgb[i : i + chunk], depth[i : i + chunk])[1].float()
+                           for i in range(0, len(idx), chunk)])  # (T, feat_dim, h, w); fmt: skip
+    size = t.geom.rows
+    sem = np.zeros((size, size), np.int64)
+    g = house.gt.semantic_map[t.row0 : t.row0 + size, t.col0 : t.col0 + size]
     sem[: g.shape[0], : g.shape[1]] = g
     return feats, depth, torch.from_numpy(house.model_poses()[idx]), torch.from_numpy(sem)
 
 
-def _short_tours(house: HouseData, rng: np.random.Generator, count: int) -> list[ShortTour]:
-    """``count`` random short tours; observed cells are computed for their frames only."""
-    n = len(house) - SHORT_LEN + 1
+def _short_tours(
+    house: HouseData, rng: np.random.Generator, count: int, length: int = SHORT_LEN,
+    size: int = CROP,
+) -> list[ShortTour]:  # fmt: skip
+    """``count`` random windows of ``length`` steps on ``size``-cell crops (default: the
+    paper's short tours); observed cells are computed for their frames only."""
+    n = len(house) - length + 1
+    if n <= 0:
+        return []
     starts = rng.choice(n, size=min(count, n), replace=False)
     empty = np.zeros(0, np.int64)
     observed = [empty] * len(house)
     for s in starts:
-        for i in range(s, s + SHORT_LEN):
+        for i in range(s, s + length):
             if observed[i] is empty:
                 depth = house.depth_mm[i].astype(np.float32) / 1000.0
                 observed[i] = observed_cells(depth, house.intr, house.c2w[i], house.gt.geom)
     return cut_short_tours(observed, house.gt.instance_map, house.gt.geom, house.categories,
-                           rng, count, SHORT_LEN, CROP, starts)  # fmt: skip
+                           rng, count, length, size, starts)  # fmt: skip
 
 
 def _build_memory(
@@ -351,20 +365,23 @@ def _eval_memory(encoder, model, house: HouseData, pcfg: PipelineConfig, n: int 
 # --- stage 3: question answering ------------------------------------------------------------
 
 
-def _qa_samples(house: HouseData, encoder, model, rng, count: int, pcfg: PipelineConfig) -> list:
+def _qa_samples(
+    house: HouseData, encoder, model, rng, count: int, pcfg: PipelineConfig,
+    length: int = SHORT_LEN, size: int = CROP,
+) -> list:  # fmt: skip
     """(memory fp16 (1, C, R, Cc), temporal uint8 (1, S, R, Cc), questions, targets (Q, R, Cc))
-    for short tours of a house that ask something."""
+    for windows of a house (``length`` steps, ``size``-cell crops) that ask something."""
     out = []
     with torch.no_grad():
-        for t in _short_tours(house, rng, count):
+        for t in _short_tours(house, rng, count, length, size):
             if not t.questions:
                 continue
             feats, depth, c2w, _ = _window_inputs(house, t, encoder)
             state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
-            obs = np.zeros(CROP * CROP, bool)
+            obs = np.zeros(size * size, bool)
             for o in t.observed:
                 obs[o] = True
-            obs = obs.reshape(CROP, CROP)
+            obs = obs.reshape(size, size)
             targets = np.stack([np.isin(t.instance_map, q["answer_instances"]) & obs
                                 for q in t.questions])  # fmt: skip
             out.append(
@@ -425,7 +442,15 @@ def train_qa(
     tours_per_house: int = 24,
     seed: int = 2,
     pose_noise: str = "none",
+    long_from_minutes: float | None = QA_LONG_FROM_MINUTES,
+    long_windows: tuple[tuple[int, int], ...] = QA_LONG_WINDOWS,
+    long_per_house: int = 2,
+    long_share: float = 0.75,
 ) -> dict:
+    """LingUNet heads on the short tours' questions; from ``long_from_minutes`` of the budget
+    on (None: never), ``long_share`` of the steps on longer windows (``long_windows``: (steps, crop
+    cells) pairs, ``long_per_house`` of each per house), whose maps, distractors and time
+    segments look more like a whole tour's; the rest stay on short tours."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
@@ -433,12 +458,18 @@ def train_qa(
     pcfg = PipelineConfig()
     files = tour_files(data / "train")[:houses_for_cache]
     cache: list = []
+    long_cache: list = []
     for i, f in enumerate(files):
         house = load_house(f, observed=False)
         if pose_noise != "none":
             house.with_pose_noise(pose_noise, seed + i)
         cache += _qa_samples(house, encoder, model, rng, tours_per_house, pcfg)
-        say(f"qa: memories of house {i + 1}/{len(files)}: {len(cache)} short tours")
+        if long_from_minutes is not None:
+            for length, size in long_windows:
+                long_cache += _qa_samples(house, encoder, model, rng, long_per_house, pcfg,
+                                          length, size)  # fmt: skip
+        say(f"qa: memories of house {i + 1}/{len(files)}: {len(cache)} short tours, "
+            f"{len(long_cache)} long windows")  # fmt: skip
     val = _qa_samples(load_house(tour_files(data / "val")[0], observed=False), encoder, model,
                       np.random.default_rng(9), 16, pcfg)  # fmt: skip
     # the budget counts training only, not the memories computed above
@@ -448,9 +479,15 @@ def train_qa(
     opts, mods = _optimise_heads(heads, lr, weight_decay)
     st.resume(mods)
     losses: dict[str, list[float]] = {n: [] for n in heads}
+    long_steps = 0
+    long_from_s = None if long_from_minutes is None or not long_cache else long_from_minutes * 60
     while not st.done():
         for k in rng.permutation(len(cache)):
             mem, temporal, texts, targets = cache[k]
+            if (long_from_s is not None and st.elapsed_s >= long_from_s
+                    and rng.random() < long_share):  # fmt: skip
+                mem, temporal, texts, targets = long_cache[int(rng.integers(len(long_cache)))]
+                long_steps += 1
             if rng.random() < 0.5:  # mirror the map (questions do not depend on handedness)
                 mem, temporal, targets = mem.flip(-1), temporal.flip(-1), targets.flip(-1)
             for name, (head, qenc) in heads.items():
@@ -507,6 +544,9 @@ def train_qa(
         "steps": st.step,
         "minutes": round(st.elapsed_s / 60, 1),
         "short_tours": len(cache),
+        "long_windows": len(long_cache),
+        "long_from_minutes": long_from_minutes if long_cache else None,
+        "long_steps": long_steps,
         "positive_fraction": pos,
         "val": quality,
     }

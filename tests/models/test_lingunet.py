@@ -80,3 +80,23 @@ def test_masked_cross_entropy_ignores_unobserved_cells() -> None:
     other[:, :, 2:] = 100.0
     assert torch.equal(masked_cross_entropy(logits, target, mask),
                        masked_cross_entropy(other, target, mask))  # fmt: skip
+
+
+@pytest.mark.parametrize("size", [(32, 32), (37, 29), (9, 50)])
+def test_tap_decoder_equals_the_transposed_convs(size: tuple[int, int]) -> None:
+    """test that the inference decoder (folded kernels, per-tap products, four phases) gives
+    the layers' own logits on even and odd maps, in fp32 and close in bf16."""
+    torch.manual_seed(0)
+    net = LingUNet(LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, out_stride=2))
+    for p in net.parameters():  # biases matter: make them non-trivial
+        p.data.normal_(0, 0.3)
+    mem, q = torch.randn(1, 12, *size), torch.randn(3, 16)
+    with torch.no_grad():
+        enc = net.encode(mem)
+        ref = net.decode(enc, q, size)
+        taps = net.decode(enc, q, size, taps=True)
+        assert taps.shape == (3, *size)
+        assert torch.allclose(taps, ref, atol=1e-4), (taps - ref).abs().max()
+        half = net.decode([e.bfloat16() for e in enc], q, size, taps=True)
+    assert half.dtype == torch.float32 and (half - ref).abs().max() < 0.05 * ref.abs().max()
+    assert not torch.allclose(taps[0], taps[1])  # each question its own answer

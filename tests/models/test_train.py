@@ -45,3 +45,11 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     said.clear()
     train(tmp_path / "data", out, list(STAGES), minutes, said.append)
     assert all("skipped" in line for line in said) and len(said) == len(STAGES)
+    # the qa stage's second phase: longer windows on bigger crops (here 40 steps, 120 cells)
+    from models.train import train_qa
+
+    (out / ".train" / "qa.pt").unlink()
+    qa = train_qa(tmp_path / "data", out, 0.01, said.append, long_from_minutes=0.0,
+                  long_windows=((40, 120),), long_per_house=1, long_share=1.0)  # fmt: skip
+    assert qa["long_windows"] == 1 and qa["long_steps"] >= 1
+    assert Pipeline.from_dir(out).lingunet.config.out_stride == 2
