@@ -102,10 +102,10 @@ class LingUNet(nn.Module, Checkpointable):
 
         ``taps``: compute it as `_decode_taps` where that applies (one shared encoding,
         ``out_stride`` 2, no autograd), one question at a time."""
-        if taps and enc[0].shape[0] == 1 and self.config.out_stride == 2:
-            if not torch.is_grad_enabled():
-                return torch.cat([self._decode_taps(enc, q[i : i + 1], size)
-                                  for i in range(len(q))])  # fmt: skip
+        shared = enc[0].shape[0] == 1 and self.config.out_stride == 2
+        if taps and shared and not torch.is_grad_enabled():
+            return torch.cat([self._decode_taps(enc, q[i : i + 1], size)
+                              for i in range(len(q))])  # fmt: skip
         c = self.config.width
         qn = F.normalize(q, dim=-1)  # (Q, q_dim), L2-normalised as the appendix
         skips = []

@@ -254,8 +254,9 @@ def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder, chunk: 
     idx = np.arange(t.start, t.start + t.length)
     rgb, depth = house.tensors(idx)
     with torch.no_grad(), _autocast():
-        feats = torch.cat([encoder(rgb[i : i + chunk], depth[i : i + chunk])[1].float()
-                           for i in range(0, len(idx), chunk)])  # (T, feat_dim, h, w); fmt: skip
+        parts = [encoder(rgb[i : i + chunk], depth[i : i + chunk])[1].float()
+                 for i in range(0, len(idx), chunk)]  # fmt: skip
+    feats = torch.cat(parts)  # (T, feat_dim, h, w)
     size = t.geom.rows
     sem = np.zeros((size, size), np.int64)
     g = house.gt.semantic_map[t.row0 : t.row0 + size, t.col0 : t.col0 + size]
