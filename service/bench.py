@@ -74,12 +74,27 @@ def _decode(tour: Path) -> tuple[list[TourFrame], float]:
     return frames, (time.perf_counter() - t0) / len(frames)
 
 
+def _rss_mb() -> float:
+    """This process's resident memory now (Linux), MB."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return round(int(line.split()[1]) / 1024, 1)
+    return float("nan")
+
+
 def ingest_in_process(
     pipe: Pipeline, frames: list[TourFrame], decode_s: float, part_frames: int, out_dir: Path,
-    batch: int = 16,
+    batch: int = 16, walks: int = 1,
 ) -> dict:  # fmt: skip
-    """The service's ingest stages, timed one by one; the memory saved after every part."""
+    """The service's ingest stages, timed one by one; the memory saved after every part.
+
+    ``walks`` > 1: the tour walked again (the same frames, later), so the tour grows longer
+    while the house does not: time against length, and the memory's size and the process's
+    RSS at the end of each walk."""
     t = dict.fromkeys(STAGES, 0.0)
+    per_walk: list[dict] = []
+    frames = list(frames) * walks
     state = pipe.new_state()
     curve: list[tuple[int, float]] = []
     quant = pipe.cfg.memory_quant
@@ -112,11 +127,16 @@ def ingest_in_process(
                     os.fsync(fh.fileno())
                 t["persist"] += time.perf_counter() - t0
             curve.append((done, sum(t.values())))
+            if done % (len(frames) // walks) < batch and done >= len(frames) // walks:
+                per_walk.append({"frames": done, "seconds": round(sum(t.values()), 2),
+                                 "memory_mb": round(MemoryEngine.nbytes(state) / 2**20, 2),
+                                 "rss_mb": _rss_mb()})  # fmt: skip
     total = sum(t.values())
     return {
         "fps": round(len(frames) / total, 2),
         "stages_ms": {k: round(1000 * v / len(frames), 2) for k, v in t.items()},
         "curve": curve,
+        "walks": per_walk,
         "state": state,
     }
 
@@ -257,6 +277,7 @@ def run_bench(
     part_frames = 40 if quick else 100
     reps = 8 if quick else 40
     sizes = SIZES[:2] if quick else SIZES
+    walks = 1 if quick else 2  # the full run: 2,000 frames in process, the tour walked twice
     with tempfile.TemporaryDirectory(prefix="emqa-bench-") as tmp:
         work = Path(tmp)
         say(f"rendering a {n_frames}-frame tour")
@@ -264,7 +285,7 @@ def run_bench(
         write_tour(3, tour, "test", WorldConfig(), max_frames=n_frames)
         frames, decode_s = _decode(tour)
         say("ingest, in process")
-        fast = ingest_in_process(pipe, frames, decode_s, part_frames, work)
+        fast = ingest_in_process(pipe, frames, decode_s, part_frames, work, walks=walks)
         say("ingest, reference path")
         ref_frames = frames[: min(len(frames), 120 if quick else 400)]
         ref = ingest_reference(pipe, ref_frames, decode_s)
@@ -280,7 +301,8 @@ def run_bench(
             pipe.set_fast(True)
         mem = memory_size(fast["state"], work, pipe.cfg.memory_quant)
         mem_ref = memory_size(fast["state"], work, quant=0)  # the fp32 file
-    half = next(s for n, s in fast["curve"] if n >= len(frames) // 2)
+    n_in = fast["curve"][-1][0]
+    half = next(s for n, s in fast["curve"] if n >= n_in // 2)
     result = {
         "machine": {**_machine(), "dtype": "bfloat16 autocast (fast), float32 (reference)"},
         "tour": {
@@ -292,7 +314,9 @@ def run_bench(
         "ingest_fps": fast["fps"],
         "ingest_http_fps": http["fps"],
         "stages_ms": fast["stages_ms"],
+        "ingest_frames_in_process": n_in,
         "ingest_2x_over_1x": round(fast["curve"][-1][1] / half, 2),
+        "ingest_walks": fast["walks"],
         "ask_ms": {k: {"p50": v["p50"], "p99": v["p99"]} for k, v in ask.items()},
         "ask_cold_ms": {k: v["cold_ms"] for k, v in ask.items()},
         "ask_batch8_speedup": ask["500"]["batch8_speedup"],

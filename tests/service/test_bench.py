@@ -59,6 +59,13 @@ def test_ingest_stages_and_plots(tour, tmp_path) -> None:
                                       "temporal", "persist"}  # fmt: skip
     assert fast["curve"][-1][0] == 20 and fast["fps"] > 0
     assert fast["state"].n_frames == 20 and (tmp_path / "memory.safetensors").exists()
+    assert [w["frames"] for w in fast["walks"]] == [20]
+    twice = ingest_in_process(pipe, frames, 0.001, part_frames=10, out_dir=tmp_path, batch=8,
+                              walks=2)  # fmt: skip
+    assert twice["state"].n_frames == 40 and [w["frames"] for w in twice["walks"]] == [24, 40]
+    # the same house walked again: a longer tour, a memory no bigger
+    assert twice["walks"][0]["memory_mb"] == twice["walks"][1]["memory_mb"] > 0
+    assert twice["walks"][1]["rss_mb"] > 0
     ref = ingest_reference(pipe, frames[:6], 0.001)
     assert ref["state"].n_frames == 6 and pipe.fast  # the fast path is back on
     result = {"curves": {"ingest_fast": fast["curve"], "ingest_reference": ref["curve"]},
