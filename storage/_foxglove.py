@@ -1,9 +1,13 @@
-"""Encode and decode the four Foxglove schemas of a tour, in protobuf or JSON.
+"""Encode and decode the Foxglove schemas of a tour, in protobuf or JSON.
 
 Messages travel between this module and ``tourfile`` as plain dicts in the JSON shape of the
 schema, except that ``timestamp`` is replaced by ``stamp_ns`` (int) and bytes fields hold
-``bytes``. Protobuf uses the compiled classes of ``foxglove_schemas_protobuf``; JSON follows
-Foxglove's JSON schemas (bytes as base64 strings, times as ``{"sec", "nsec"}``).
+``bytes``. Pose-like messages decode to the FrameTransform shape (``parent_frame_id``,
+``child_frame_id``, ``translation`` [x, y, z], ``rotation`` [x, y, z, w]): a PoseInFrame has an
+empty child (the camera's frame, filled in by the reader), a FrameTransforms message decodes to
+``{"stamp_ns", "transforms": [...]}``. Protobuf uses the compiled classes of
+``foxglove_schemas_protobuf``; JSON follows Foxglove's JSON schemas (bytes as base64 strings,
+times as ``{"sec", "nsec"}``).
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from typing import Any
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
@@ -25,6 +31,8 @@ from storage.topics import (
     SCHEMA_CALIBRATION,
     SCHEMA_COMPRESSED_IMAGE,
     SCHEMA_FRAME_TRANSFORM,
+    SCHEMA_FRAME_TRANSFORMS,
+    SCHEMA_POSE_IN_FRAME,
     SCHEMA_RAW_IMAGE,
 )
 
@@ -35,6 +43,8 @@ _PROTO_CLASSES: dict[str, Any] = {
     SCHEMA_RAW_IMAGE: RawImage,
     SCHEMA_CALIBRATION: CameraCalibration,
     SCHEMA_FRAME_TRANSFORM: FrameTransform,
+    SCHEMA_FRAME_TRANSFORMS: FrameTransforms,
+    SCHEMA_POSE_IN_FRAME: PoseInFrame,
 }
 
 
@@ -132,6 +142,25 @@ _JSON_SCHEMAS: dict[str, dict[str, Any]] = {
         "rotation": _obj("foxglove.Quaternion", {k: _num(k) for k in "xyzw"}, "Rotation component"),
     },
 }
+_JSON_SCHEMAS[SCHEMA_FRAME_TRANSFORMS] = {
+    "transforms": {
+        "type": "array",
+        "items": _obj(SCHEMA_FRAME_TRANSFORM, _JSON_SCHEMAS[SCHEMA_FRAME_TRANSFORM], "A transform"),
+        "description": "Array of transforms",
+    }
+}
+_JSON_SCHEMAS[SCHEMA_POSE_IN_FRAME] = {
+    "timestamp": _TIME,
+    "frame_id": _str("Frame of reference for pose position and orientation"),
+    "pose": _obj(
+        "foxglove.Pose",
+        {
+            "position": _obj("foxglove.Vector3", {k: _num(k) for k in "xyz"}, "Position"),
+            "orientation": _obj("foxglove.Quaternion", {k: _num(k) for k in "xyzw"}, "Orientation"),
+        },
+        "Pose in 3D space",
+    ),
+}
 
 
 def schema_record(name: str, json_encoding: bool) -> tuple[str, bytes]:
@@ -203,12 +232,17 @@ def _json_stamp(obj: dict[str, Any]) -> int:
 
 
 def _decode_json(name: str, data: bytes) -> dict[str, Any]:
-    obj = json.loads(data)
+    return _decode_json_obj(name, json.loads(data))
+
+
+def _decode_json_obj(name: str, obj: Any) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise MessageDecodeError(
             f"a {name} JSON message must be an object, got {type(obj).__name__}"
         )
     out: dict[str, Any] = {"stamp_ns": _json_stamp(obj)}
+    if name in (SCHEMA_COMPRESSED_IMAGE, SCHEMA_RAW_IMAGE, SCHEMA_CALIBRATION):
+        out["frame_id"] = str(obj.get("frame_id", ""))
     if name == SCHEMA_COMPRESSED_IMAGE:
         out.update(data=_b64(obj.get("data", ""), "data"), format=str(obj.get("format", "")))
     elif name == SCHEMA_RAW_IMAGE:
@@ -226,22 +260,44 @@ def _decode_json(name: str, data: bytes) -> dict[str, Any]:
             K=[float(v) for v in obj.get("K", [])],
         )
     elif name == SCHEMA_FRAME_TRANSFORM:
-        tr = obj.get("translation") or {}
-        rot = obj.get("rotation")
-        rot = {"w": 1.0} if rot is None else rot
-        out.update(
-            parent_frame_id=str(obj.get("parent_frame_id", "")),
-            child_frame_id=str(obj.get("child_frame_id", "")),
-            translation=[float(tr.get(k, 0.0)) for k in "xyz"],
-            rotation=[float(rot.get(k, 0.0)) for k in "xyzw"],
-        )
+        out.update(_json_transform(obj, "translation", "rotation"))
+        out["parent_frame_id"] = str(obj.get("parent_frame_id", ""))
+        out["child_frame_id"] = str(obj.get("child_frame_id", ""))
+    elif name == SCHEMA_FRAME_TRANSFORMS:
+        items = obj.get("transforms") or []
+        if not isinstance(items, list) or not all(isinstance(t, dict) for t in items):
+            raise MessageDecodeError("transforms must be a list of FrameTransform objects")
+        out["transforms"] = [_decode_json_obj(SCHEMA_FRAME_TRANSFORM, t) for t in items]
+    elif name == SCHEMA_POSE_IN_FRAME:
+        pose = obj.get("pose") or {}
+        if not isinstance(pose, dict):
+            raise MessageDecodeError(f"pose is {pose!r}, expected an object")
+        out.update(_json_transform(pose, "position", "orientation"))
+        out["parent_frame_id"] = str(obj.get("frame_id", ""))
+        out["child_frame_id"] = ""
     return out
+
+
+def _json_transform(obj: dict[str, Any], tkey: str, rkey: str) -> dict[str, Any]:
+    tr = obj.get(tkey) or {}
+    rot = obj.get(rkey)
+    rot = {"w": 1.0} if rot is None else rot
+    if not isinstance(tr, dict) or not isinstance(rot, dict):
+        raise MessageDecodeError(f"{tkey} and {rkey} must be objects")
+    return {
+        "translation": [float(tr.get(k, 0.0)) for k in "xyz"],
+        "rotation": [float(rot.get(k, 0.0)) for k in "xyzw"],
+    }
 
 
 def _decode_protobuf(name: str, data: bytes) -> dict[str, Any]:
     msg = _PROTO_CLASSES[name]()
     msg.ParseFromString(data)
+    if name == SCHEMA_FRAME_TRANSFORMS:  # no timestamp of its own
+        return {"stamp_ns": 0, "transforms": [_proto_transform(t) for t in msg.transforms]}
     out: dict[str, Any] = {"stamp_ns": msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos}
+    if name in (SCHEMA_COMPRESSED_IMAGE, SCHEMA_RAW_IMAGE, SCHEMA_CALIBRATION):
+        out["frame_id"] = msg.frame_id
     if name == SCHEMA_COMPRESSED_IMAGE:
         out.update(data=msg.data, format=msg.format)
     elif name == SCHEMA_RAW_IMAGE:
@@ -255,14 +311,23 @@ def _decode_protobuf(name: str, data: bytes) -> dict[str, Any]:
     elif name == SCHEMA_CALIBRATION:
         out.update(width=msg.width, height=msg.height, K=list(msg.K))
     elif name == SCHEMA_FRAME_TRANSFORM:
-        t, r = msg.translation, msg.rotation
-        out.update(
-            parent_frame_id=msg.parent_frame_id,
-            child_frame_id=msg.child_frame_id,
-            translation=[t.x, t.y, t.z],
-            rotation=[r.x, r.y, r.z, r.w],
-        )
+        out.update(_proto_transform(msg))
+    elif name == SCHEMA_POSE_IN_FRAME:
+        p, r = msg.pose.position, msg.pose.orientation
+        out.update(parent_frame_id=msg.frame_id, child_frame_id="",
+                   translation=[p.x, p.y, p.z], rotation=[r.x, r.y, r.z, r.w])  # fmt: skip
     return out
+
+
+def _proto_transform(msg: Any) -> dict[str, Any]:
+    t, r = msg.translation, msg.rotation
+    return {
+        "stamp_ns": msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos,
+        "parent_frame_id": msg.parent_frame_id,
+        "child_frame_id": msg.child_frame_id,
+        "translation": [t.x, t.y, t.z],
+        "rotation": [r.x, r.y, r.z, r.w],
+    }
 
 
 def decode(name: str, message_encoding: str, data: bytes) -> dict[str, Any]:

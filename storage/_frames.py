@@ -15,37 +15,36 @@ from typing import Any
 
 import cv2
 import numpy as np
-from mcap.records import Message
+from mcap.records import Message, Schema
 
 from storage import _foxglove
 from storage._geometry import interpolate_pose, pose_matrix
+from storage._ros2 import Ros2Decoder
 from storage.conventions import Intrinsics
 from storage.exceptions import InvalidTour
+from storage.sources import OWN_ROLES, Roles, kind_of
 from storage.topics import (
-    CALIBRATION_TOPIC,
-    CAMERA_FRAME,
-    COLOR_TOPIC,
-    DEPTH_TOPIC,
-    GT_INSTANCES_TOPIC,
-    POSE_TOPIC,
     SCHEMA_CALIBRATION,
     SCHEMA_COMPRESSED_IMAGE,
     SCHEMA_FRAME_TRANSFORM,
+    SCHEMA_FRAME_TRANSFORMS,
+    SCHEMA_POSE_IN_FRAME,
     SCHEMA_RAW_IMAGE,
-    WORLD_FRAME,
 )
 
 __all__ = ["FrameAssembler", "decode_image_gray16"]
 
 log = logging.getLogger(__name__)
 
-_ACCEPTED = {
-    COLOR_TOPIC: (SCHEMA_COMPRESSED_IMAGE, SCHEMA_RAW_IMAGE),
-    DEPTH_TOPIC: (SCHEMA_RAW_IMAGE, SCHEMA_COMPRESSED_IMAGE),
-    CALIBRATION_TOPIC: (SCHEMA_CALIBRATION,),
-    POSE_TOPIC: (SCHEMA_FRAME_TRANSFORM,),
-    GT_INSTANCES_TOPIC: (SCHEMA_RAW_IMAGE, SCHEMA_COMPRESSED_IMAGE),
+_IMAGES = (SCHEMA_COMPRESSED_IMAGE, SCHEMA_RAW_IMAGE)
+_ACCEPTED = {  # role -> the (Foxglove-shaped) kinds it takes
+    "color": _IMAGES,
+    "depth": _IMAGES,
+    "calibration": (SCHEMA_CALIBRATION,),
+    "pose": (SCHEMA_FRAME_TRANSFORM, SCHEMA_FRAME_TRANSFORMS, SCHEMA_POSE_IN_FRAME),
+    "instances": _IMAGES,
 }
+_MAX_CHAIN = 64
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
 _MAX_LOGGED_SKIPS = 10
 _MAX_QUATERNION_NORM_ERROR = 0.01
@@ -74,6 +73,8 @@ def _raw_pixels(msg: dict[str, Any], dtype: str, channels: int, what: str) -> np
     if rows.size < step * h:  # the last row may lack its padding
         rows = np.concatenate([rows, np.zeros(step * h - rows.size, np.uint8)])
     rows = rows.reshape(h, step)[:, : w * item]  # (H, W*item) bytes without padding
+    if msg.get("is_bigendian") and np.dtype(dtype).itemsize > 1:
+        dtype = np.dtype(dtype).newbyteorder(">")
     return np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels)
 
 
@@ -164,55 +165,112 @@ class _Track:
         del self.stamps[:i], self.items[:i]
 
 
-class FrameAssembler:
-    """Feed messages with ``add``; frames come out once the window has passed them."""
+def _edge(parent: str, child: str) -> str:
+    return f"{parent!r}->{child!r}"
 
-    def __init__(self, tolerance_ns: int, max_pose_gap_ns: int, strict: bool = False) -> None:
+
+class FrameAssembler:
+    """Feed messages with ``add``; frames come out once the window has passed them.
+
+    ``roles`` says which topic is which (``storage.sources``). Pose messages are transforms
+    between named frames (a parent and a child); the camera's pose at a frame's stamp is the
+    chain of transforms from ``roles.camera_frame`` up to ``roles.world_frame`` (or the root of
+    the tree), each taken at that stamp (or interpolated between its neighbours), static ones
+    (``roles.static`` topics) at any time.
+    """
+
+    def __init__(
+        self, tolerance_ns: int, max_pose_gap_ns: int, strict: bool = False,
+        roles: Roles = OWN_ROLES,
+    ) -> None:  # fmt: skip
         self.tol = tolerance_ns
         self.strict = strict
         self.gap = max_pose_gap_ns
+        self.roles = roles
         self.window = max(tolerance_ns, max_pose_gap_ns)
-        self.tracks = {t: _Track() for t in _ACCEPTED}
+        self.tracks = {r: _Track() for r in ("color", "depth", "calibration", "instances")}
+        self.edges: dict[tuple[str, str], _Track] = {}  # (parent, child) -> dynamic transforms
+        self.static: dict[tuple[str, str], dict[str, Any]] = {}
+        self.parent_of: dict[str, str] = {}
         self.watermark: int | None = None
         self.seen: Counter[str] = Counter()
         self.ignored: Counter[str] = Counter()
         self.skipped: Counter[str] = Counter()
         self.emitted = 0
         self._last_index = -1
+        self._ros = Ros2Decoder()
+        self._camera = roles.camera_frame
 
-    def add(self, topic: str, schema: str, encoding: str, message: Message) -> Iterator[tuple]:
-        if topic not in _ACCEPTED:
-            return
-        if schema not in _ACCEPTED[topic]:
-            self.ignored[f"{topic} has schema {schema!r}"] += 1
-            return
+    def _decode(self, topic: str, schema: Schema | None, encoding: str, message: Message):
+        name = schema.name if schema is not None else ""
         try:
-            msg = _foxglove.decode(schema, encoding, message.data)
+            if encoding == "cdr" and schema is not None:
+                return self._ros.decode(schema, message.data)
+            return _foxglove.decode(name, encoding, message.data)
         except _foxglove.MessageDecodeError as e:
             raise InvalidTour(
                 f"message on {topic} at log_time {message.log_time} does not decode "
-                f"as {schema} ({encoding}): {e}"
+                f"as {name} ({encoding}): {e}"
             ) from None
-        if topic == POSE_TOPIC and (msg["parent_frame_id"], msg["child_frame_id"]) != (
-            WORLD_FRAME,
-            CAMERA_FRAME,
-        ):
-            self.ignored[
-                f"{topic} {msg['parent_frame_id']!r}->{msg['child_frame_id']!r} "
-                f"(want {WORLD_FRAME!r}->{CAMERA_FRAME!r})"
-            ] += 1
+
+    def add(
+        self, topic: str, schema: Schema | None, encoding: str, message: Message
+    ) -> Iterator[tuple]:
+        role = self.roles.role_of(topic)
+        if role is None:
             return
-        stamp = msg["stamp_ns"] or message.log_time
-        if topic == POSE_TOPIC and (why := _bad_pose(msg)) is not None:
-            if self.strict:
-                raise InvalidTour(f"{topic} at {stamp} ns: {why}")
-            self.ignored[f"{topic} {why}"] += 1
+        kind = kind_of(schema, encoding)
+        if kind not in _ACCEPTED[role]:
+            name = schema.name if schema is not None else ""
+            self.ignored[f"{topic} has schema {name!r}"] += 1
             return
+        msg = self._decode(topic, schema, encoding, message)
+        if role == "pose":
+            stamp = self._add_transforms(topic, kind, msg, message)
+            if stamp is None:
+                return
+        else:
+            stamp = msg["stamp_ns"] or message.log_time
+            if role == "color" and self._camera is None:
+                self._camera = msg.get("frame_id") or None
+            self.tracks[role].add((stamp, message.sequence, kind, msg))
         self.seen[topic] += 1
-        self.tracks[topic].add((stamp, message.sequence, schema, msg))
         if self.watermark is None or stamp > self.watermark:
             self.watermark = stamp
             yield from self._flush(self.watermark - self.window)
+
+    def _add_transforms(
+        self, topic: str, kind: str, msg: dict[str, Any], message: Message
+    ) -> int | None:
+        """File the transforms of one pose message; the newest stamp, None if none is kept."""
+        items = msg["transforms"] if kind == SCHEMA_FRAME_TRANSFORMS else [msg]
+        static = topic in self.roles.static
+        newest: int | None = None
+        for t in items:
+            parent, child = t["parent_frame_id"], t["child_frame_id"]
+            if not child:  # a pose of the camera (PoseInFrame, PoseStamped)
+                child = self._camera or ""
+            only = self.roles.only_edge
+            if only is not None and (parent, child) != only:
+                self.ignored[f"{topic} {parent!r}->{child!r} (want {only[0]!r}->{only[1]!r})"] += 1
+                continue
+            stamp = t["stamp_ns"] or message.log_time
+            if (why := _bad_pose(t)) is not None:
+                if self.strict:
+                    raise InvalidTour(f"{topic} at {stamp} ns: {why}")
+                self.ignored[f"{topic} {why}"] += 1
+                continue
+            if parent == child:
+                continue
+            self.parent_of[child] = parent
+            if static:
+                self.static[(parent, child)] = t
+            else:
+                self.edges.setdefault((parent, child), _Track()).add(
+                    (stamp, message.sequence, kind, t)
+                )
+            newest = stamp if newest is None else max(newest, stamp)
+        return newest
 
     def finish(self) -> Iterator[tuple]:
         if self.watermark is not None:
@@ -228,7 +286,7 @@ class FrameAssembler:
         return None
 
     def _flush(self, upto: int | None) -> Iterator[tuple]:
-        colors = self.tracks[COLOR_TOPIC]
+        colors = self.tracks["color"]
         while colors.items and (upto is None or colors.stamps[0] < upto):
             del colors.stamps[0]
             frame = self._frame(colors.items.pop(0))
@@ -236,12 +294,20 @@ class FrameAssembler:
                 self.emitted += 1
                 yield frame
         cutoff = (colors.stamps[0] if colors.stamps else (upto or 0)) - self.window
-        for topic, track in self.tracks.items():
-            if topic != COLOR_TOPIC:
-                track.drop_before(cutoff, keep_one=topic in (POSE_TOPIC, CALIBRATION_TOPIC))
+        for role, track in self.tracks.items():
+            if role != "color":
+                track.drop_before(cutoff, keep_one=role == "calibration")
+        for track in self.edges.values():
+            track.drop_before(cutoff, keep_one=True)
 
-    def _pose(self, t: int) -> np.ndarray | None:
-        poses = self.tracks[POSE_TOPIC]
+    def _edge_at(self, parent: str, child: str, t: int) -> np.ndarray | None:
+        """(4, 4) transform parent <- child at ``t`` (static, exact, or interpolated)."""
+        if (parent, child) in self.static:
+            m = self.static[(parent, child)]
+            return pose_matrix(m["translation"], m["rotation"])
+        poses = self.edges.get((parent, child))
+        if poses is None:
+            return None
         p0 = poses.before(t, inclusive=True)
         if p0 is not None and p0[0] == t:
             return pose_matrix(p0[3]["translation"], p0[3]["rotation"])
@@ -254,30 +320,60 @@ class FrameAssembler:
             m0["translation"], m0["rotation"], m1["translation"], m1["rotation"], a
         )
 
+    def known_frames(self) -> str:
+        names = sorted(set(self.parent_of) | set(self.parent_of.values()))
+        topics = ", ".join((*self.roles.poses, *self.roles.static)) or "the pose topics"
+        return f"{topics} have: {', '.join(names) or 'no transforms'}"
+
+    def _pose(self, t: int) -> tuple[np.ndarray | None, str]:
+        """The camera's c2w at ``t``, or None and why not."""
+        frame = self._camera
+        if frame is None:
+            return None, "the colour images name no frame_id; give camera_frame"
+        if frame not in self.parent_of and self.roles.only_edge is None:
+            return None, f"no pose for camera frame {frame!r}; {self.known_frames()}"
+        c2w = np.eye(4)
+        for _ in range(_MAX_CHAIN):
+            if frame == self.roles.world_frame:
+                return c2w, ""
+            parent = self.parent_of.get(frame)
+            if parent is None:
+                if self.roles.world_frame is None:  # the root of the tree
+                    return c2w, ""
+                parent = self.roles.world_frame
+            m = self._edge_at(parent, frame, t)
+            if m is None:
+                what = "pose" if self.roles.only_edge else f"transform {_edge(parent, frame)}"
+                return None, (
+                    f"no {what} ({', '.join(self.roles.poses)}) at that stamp nor "
+                    f"neighbours within {self.gap / 1e6:g} ms"
+                )
+            c2w = m @ c2w
+            frame = parent
+        return None, f"the transforms above {self._camera!r} loop; {self.known_frames()}"
+
     def _frame(self, color: tuple[int, int, str, dict[str, Any]]) -> tuple | None:
         """(index, stamp_ns, rgb, depth_m, intr, c2w, instances) or None (skipped)."""
         t, seq, schema, msg = color
+        r = self.roles
         index = seq if seq > self._last_index else self._last_index + 1
         self._last_index = index
-        depth = self.tracks[DEPTH_TOPIC].nearest(t, self.tol)
+        depth = self.tracks["depth"].nearest(t, self.tol)
         if depth is None:
-            return self._skip(f"no depth ({DEPTH_TOPIC}) within {self.tol / 1e6:g} ms", t)
+            return self._skip(f"no depth ({r.depth}) within {self.tol / 1e6:g} ms", t)
         try:
-            c2w = self._pose(t)
+            c2w, why = self._pose(t)
         except ValueError as e:
             return self._skip(f"bad pose: {e}", t)
         if c2w is None:
-            return self._skip(
-                f"no pose ({POSE_TOPIC}) at that stamp nor neighbours within {self.gap / 1e6:g} ms",
-                t,
-            )
-        calib = self.tracks[CALIBRATION_TOPIC].before(t + self.tol, inclusive=True)
-        calib = calib or self.tracks[CALIBRATION_TOPIC].after(t)
+            return self._skip(why, t)
+        calib = self.tracks["calibration"].before(t + self.tol, inclusive=True)
+        calib = calib or self.tracks["calibration"].after(t)
         if calib is None:
-            return self._skip(f"no calibration ({CALIBRATION_TOPIC})", t)
+            return self._skip(f"no calibration ({r.calibration})", t)
         where = f"frame at {t} ns"
-        rgb = _decode_color(schema, msg, f"{COLOR_TOPIC} {where}")
-        depth_m = _decode_depth(depth[2], depth[3], f"{DEPTH_TOPIC} {where}")
+        rgb = _decode_color(schema, msg, f"{r.color} {where}")
+        depth_m = _decode_depth(depth[2], depth[3], f"{r.depth} {where}")
         h, w = rgb.shape[:2]
         c = calib[3]
         if depth_m.shape != (h, w) or (c["width"], c["height"]) != (w, h) or len(c["K"]) != 9:
@@ -288,14 +384,12 @@ class FrameAssembler:
             )
         k = c["K"]
         intr = Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), w, h)
-        inst_msg = self.tracks[GT_INSTANCES_TOPIC].nearest(t, self.tol)
+        inst_msg = self.tracks["instances"].nearest(t, self.tol)
         instances = None
         if inst_msg is not None:
-            instances = _decode_instances(inst_msg[2], inst_msg[3], f"{GT_INSTANCES_TOPIC} {where}")
+            instances = _decode_instances(inst_msg[2], inst_msg[3], f"{r.instances} {where}")
             if instances.shape != (h, w):
-                raise InvalidTour(
-                    f"{GT_INSTANCES_TOPIC} {where} is {instances.shape}, colour is {(h, w)}"
-                )
+                raise InvalidTour(f"{r.instances} {where} is {instances.shape}, colour is {(h, w)}")
         return (index, t, rgb, depth_m.astype(np.float32), intr, c2w, instances)
 
     def skip_summary(self) -> str:

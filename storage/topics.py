@@ -18,11 +18,21 @@ __all__ = [
     "OBSERVED_MAP_ATTACHMENT",
     "POSE_TOPIC",
     "QUESTIONS_ATTACHMENT",
+    "ROS_CAMERA_INFO",
+    "ROS_COMPRESSED_IMAGE",
+    "ROS_IMAGE",
+    "ROS_ODOMETRY",
+    "ROS_POSE_STAMPED",
+    "ROS_TF",
     "SCHEMA_CALIBRATION",
     "SCHEMA_COMPRESSED_IMAGE",
     "SCHEMA_FRAME_TRANSFORM",
+    "SCHEMA_FRAME_TRANSFORMS",
+    "SCHEMA_POSE_IN_FRAME",
     "SCHEMA_RAW_IMAGE",
     "SEMANTIC_MAP_ATTACHMENT",
+    "TF_STATIC_TOPIC",
+    "TF_TOPIC",
     "TOUR_METADATA",
     "WORLD_FRAME",
 ]
@@ -38,6 +48,18 @@ SCHEMA_COMPRESSED_IMAGE = "foxglove.CompressedImage"
 SCHEMA_RAW_IMAGE = "foxglove.RawImage"
 SCHEMA_CALIBRATION = "foxglove.CameraCalibration"
 SCHEMA_FRAME_TRANSFORM = "foxglove.FrameTransform"
+SCHEMA_FRAME_TRANSFORMS = "foxglove.FrameTransforms"
+SCHEMA_POSE_IN_FRAME = "foxglove.PoseInFrame"
+
+# ROS 2 (profile ros2, schema encoding ros2msg, message encoding cdr)
+ROS_IMAGE = "sensor_msgs/msg/Image"
+ROS_COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+ROS_CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+ROS_TF = "tf2_msgs/msg/TFMessage"
+ROS_POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+ROS_ODOMETRY = "nav_msgs/msg/Odometry"
+TF_TOPIC = "/tf"
+TF_STATIC_TOPIC = "/tf_static"
 
 WORLD_FRAME = "world"
 CAMERA_FRAME = "camera"  # the camera optical frame (OpenCV: x right, y down, z forward)

@@ -26,6 +26,7 @@ from storage._geometry import matrix_to_quaternion
 from storage._mcapstream import DEFAULT_MAX_CHUNK_BYTES, Census, Source, iter_records
 from storage.conventions import Intrinsics, MapGeometry
 from storage.exceptions import InvalidTour
+from storage.sources import OWN_ROLES, Roles
 from storage.topics import (
     CALIBRATION_TOPIC,
     CAMERA_FRAME,
@@ -345,6 +346,7 @@ def read_frames(
     max_pose_gap_s: float = 0.5,
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
     strict: bool = False,
+    roles: Roles = OWN_ROLES,
 ) -> Iterator[TourFrame]:
     """The frames of a tour, in stamp order, streaming.
 
@@ -354,9 +356,16 @@ def read_frames(
     warning; a file with no usable frame raises InvalidTour naming what it holds. With ``strict``
     (what the service uses: nothing of a part is stored half) any unusable frame or pose message
     raises InvalidTour instead of being skipped.
+
+    ``roles`` (``storage.sources.discover``) reads another recording's topics; its
+    ``up_rotation`` turns every pose into a z-up world.
     """
     census = Census()
-    asm = FrameAssembler(int(tolerance_s * 1e9), int(max_pose_gap_s * 1e9), strict)
+    asm = FrameAssembler(int(tolerance_s * 1e9), int(max_pose_gap_s * 1e9), strict, roles)
+    rot = None
+    if roles.up_rotation != OWN_ROLES.up_rotation:
+        rot = np.eye(4)
+        rot[:3, :3] = roles.rotation
     state: dict[str, Any] = {}
     for record in iter_records(
         src,
@@ -371,24 +380,28 @@ def read_frames(
             if ch is None:
                 raise InvalidTour(f"message on unknown channel id {record.channel_id}")
             schema = census.schemas.get(ch.schema_id)
-            for fields in asm.add(
-                ch.topic, schema.name if schema else "", ch.message_encoding, record
-            ):
-                yield TourFrame(*fields)
+            for fields in asm.add(ch.topic, schema, ch.message_encoding, record):
+                yield _frame(fields, rot)
     for fields in asm.finish():
-        yield TourFrame(*fields)
+        yield _frame(fields, rot)
     asm.log_skips()
     if asm.emitted == 0:
-        missing = [
-            t
-            for t in (COLOR_TOPIC, DEPTH_TOPIC, POSE_TOPIC, CALIBRATION_TOPIC)
-            if asm.seen.get(t, 0) == 0
-        ]
+        wanted = (roles.color, roles.depth, *roles.poses, roles.calibration)
+        missing = [t for t in wanted if asm.seen.get(t, 0) == 0]
+        if roles.static and not asm.seen.get(roles.poses[0] if roles.poses else "", 0):
+            missing = [t for t in missing if t not in roles.poses]
         raise InvalidTour(
             f"no usable frames; topics found: {census.describe()}; "
             f"missing or unusable: {', '.join(missing) or 'none'}; {asm.skip_summary()}"
             + ("; file truncated" if "truncated" in state else "")
         )
+
+
+def _frame(fields: tuple, rot: np.ndarray | None) -> TourFrame:
+    frame = TourFrame(*fields)
+    if rot is not None:
+        frame.c2w = rot @ frame.c2w
+    return frame
 
 
 def _metadata_float(meta: dict[str, str], key: str) -> float:
