@@ -209,8 +209,8 @@ def _census(src: Source, **read_kw: Any) -> dict[str, _Channel]:
     ros = Ros2Decoder()
     for r in iter_records(src, **read_kw):
         if isinstance(r, Schema):
-            schemas[r.id] = r
-        elif isinstance(r, Channel):
+            schemas.setdefault(r.id, r)
+        elif isinstance(r, Channel) and r.id not in by_id:  # (the summary repeats them)
             s = schemas.get(r.schema_id)
             ch = _Channel(r.topic, s.name if s else "", r.message_encoding,
                           kind_of(s, r.message_encoding))  # fmt: skip
@@ -317,19 +317,14 @@ def discover(src: Source, opts: SourceOptions | None = None, **read_kw: Any) -> 
             "a transform or pose schema",
         )
         dynamic: tuple[str, ...] = () if p.topic in static else (p.topic,)
-    elif tfs:
-        dynamic = tuple(c.topic for c in tfs if c.topic not in static)
     else:
-        p = _pick(
-            "pose",
-            None,
-            [c for c in channels.values() if _is_pose(c)],
-            channels,
-            "pose_topic",
-            "foxglove.FrameTransform(s), foxglove.PoseInFrame, "
-            "tf2_msgs/msg/TFMessage, geometry_msgs/msg/PoseStamped or nav_msgs/msg/Odometry",
-        )
-        dynamic = (p.topic,)
+        dynamic = tuple(c.topic for c in tfs if c.topic not in static)
+        if not dynamic:  # static transforms alone do not move a camera: a pose topic does
+            p = _pick("pose", None, [c for c in channels.values() if _is_pose(c)], channels,
+                      "pose_topic", "foxglove.FrameTransform(s), foxglove.PoseInFrame, "
+                      "tf2_msgs/msg/TFMessage, geometry_msgs/msg/PoseStamped or "
+                      "nav_msgs/msg/Odometry")  # fmt: skip
+            dynamic = (p.topic,)
     camera = opts.camera_frame or color_frame or None
     return Roles(color=color.topic, depth=depth.topic, calibration=calib.topic,
                  poses=dynamic, static=static, camera_frame=camera, up=opts.up)  # fmt: skip
