@@ -10,7 +10,8 @@ the Laplacian below ``blur_threshold``) dropped, and valid depth eroded by a dis
 ``erode_px`` pixels (depth edges are unreliable). The world's up axis is made +z: ``up="z"``
 keeps the poses, ``"y"`` / ``"-y"`` turn a y-up / y-down world, ``"auto"`` finds up as the direction
 normal to every camera's image +x (horizontal for a camera without roll, whatever its pitch;
-the tour must turn), for held or robot-mounted cameras that stay level.
+the tour must turn), for held or robot-mounted cameras that stay level (``storage._up``, which
+the MCAP ingest refines with the floor plane).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from storage._geometry import interpolate_pose, quaternion_to_matrix
+from storage._up import up_rotation
 from storage.conventions import Intrinsics
 from storage.tourfile import TourFrame, TourWriter
 
@@ -95,27 +98,11 @@ def _list(path: Path) -> list[tuple[float, list[str]]]:
 
 
 def quat_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    q = np.array([qw, qx, qy, qz], np.float64)
-    n = np.linalg.norm(q)
-    if not 0.5 < n < 1.5:
+    """(3, 3) rotation of a TUM quaternion; ValueError when it is far from unit norm."""
+    q = np.array([qx, qy, qz, qw], np.float64)
+    if not 0.5 < np.linalg.norm(q) < 1.5:
         raise ValueError(f"quaternion (x, y, z, w) = {(qx, qy, qz, qw)} is not a rotation")
-    w, x, y, z = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + a * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(d)
-    return (math.sin((1 - a) * th) * q0 + math.sin(a * th) * q1) / math.sin(th)
+    return quaternion_to_matrix(q)
 
 
 class _Trajectory:
@@ -150,44 +137,13 @@ class _Trajectory:
             if self.t[i1] - self.t[i0] > max_gap:
                 return None
             a = (t - self.t[i0]) / (self.t[i1] - self.t[i0])
-        q = _slerp(self.q[i0], self.q[i1], a)
-        c2w = np.eye(4)
-        c2w[:3, :3] = quat_to_matrix(*q)
-        c2w[:3, 3] = (1 - a) * self.p[i0] + a * self.p[i1]
-        return c2w
+        return interpolate_pose(self.p[i0], self.q[i0], self.p[i1], self.q[i1], a)
 
 
 def _up_rotation(up: str, c2ws: list[np.ndarray]) -> np.ndarray:
-    """World rotation making +z up."""
+    """(4, 4) world rotation making +z up, from the cameras alone (``storage._up``)."""
     r = np.eye(4)
-    if up == "z":
-        return r
-    if up == "y":  # y up -> z up: (x, y, z) -> (x, -z, y)
-        r[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
-        return r
-    if up == "-y":
-        r[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
-        return r
-    if up != "auto":
-        raise ValueError(f"up must be z, y, -y or auto, not {up!r}")
-    # A level camera's image +x is horizontal whatever its pitch: up is the direction normal
-    # to all of them (needs turns); its sign puts the cameras' image +y (down) below.
-    right = np.array([c[:3, 0] for c in c2ws])
-    evals, evecs = np.linalg.eigh(right.T @ right)
-    mean_down = np.mean([c[:3, 1] for c in c2ws], axis=0)
-    if evals[1] > 0.01 * evals[2]:
-        down = -evecs[:, 0] if np.dot(evecs[:, 0], mean_down) < 0 else evecs[:, 0]
-    else:  # a straight walk: the mean down direction
-        down = mean_down
-    down = down / np.linalg.norm(down)
-    target = np.array([0.0, 0.0, -1.0])
-    v, c = np.cross(down, target), float(np.dot(down, target))
-    if np.linalg.norm(v) < 1e-9:
-        if c < 0:
-            r[:3, :3] = np.diag([1.0, -1.0, -1.0])
-        return r
-    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    r[:3, :3] = np.eye(3) + vx + vx @ vx / (1 + c)
+    r[:3, :3] = up_rotation(up, c2ws)
     return r
 
 
