@@ -41,6 +41,7 @@ from service.schemas import (
 )
 from service.settings import Settings
 from storage._durable import commit, temp_path
+from storage.sources import SourceOptions
 from storage.tours import TourRecord, TourStore, scan_part
 
 __all__ = ["ServiceContext"]
@@ -79,12 +80,17 @@ class ServiceContext:
         """The tour if it is the tenant's; 404 as for no tour otherwise."""
         return self.store.owned(tour_id, tenant.name)
 
-    def create_tour(self, tenant: Tenant, name: str | None) -> TourRecord:
+    def create_tour(
+        self, tenant: Tenant, name: str | None, options: SourceOptions | None = None
+    ) -> TourRecord:
         tours, _ = self.store.usage(tenant.name)
         if tours >= tenant.max_tours:
             raise QuotaExceeded(f"tenant {tenant.name!r} has {tours} tours, its quota; "
                                 "delete some first")  # fmt: skip
-        return self.store.create(name, tenant.name)
+        rec = self.store.create(name, tenant.name)
+        if options is not None:
+            self.store.set_options(rec.id, options)
+        return rec
 
     def check_bytes(self, tenant: Tenant, incoming: int) -> None:
         """QuotaExceeded when ``incoming`` more bytes would pass the tenant's storage quota."""
@@ -141,19 +147,26 @@ class ServiceContext:
         self.store.delete(tour_id)
         self.memories.forget(tour_id)
 
-    def append_part(self, tour_id: str, part: int, tmp: Path) -> PartAck:
-        """Validate the received file ``tmp`` and store it as part ``part`` (consumes tmp)."""
+    def append_part(
+        self, tour_id: str, part: int, tmp: Path, options: SourceOptions | None = None
+    ) -> PartAck:
+        """Validate the received file ``tmp`` and store it as part ``part`` (consumes tmp).
+
+        ``options``: how to read the recording (query parameters); the tour's first part
+        fixes them, later parts are read the same way (409 when they ask otherwise)."""
         try:
             s = self.settings
             have = self.store.get(tour_id).frames
             tol = s.frame_tolerance_s
+            source = self.store.read_source(tour_id, options)
             scan = scan_part(tmp, tolerance_s=tol, max_pose_gap_s=2 * tol,
                              max_pixels=s.max_image_pixels,
-                             max_frames=max(0, s.max_frames_per_tour - have))  # fmt: skip
+                             max_frames=max(0, s.max_frames_per_tour - have),
+                             source=source)  # fmt: skip
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-        rec, created = self.store.add_part(tour_id, part, tmp, scan)
+        rec, created = self.store.add_part(tour_id, part, tmp, scan, options)
         if created:
             self.memories.schedule(tour_id)
         return PartAck(part=rec.part, frames=rec.frames, first_frame=rec.first_frame,

@@ -21,6 +21,7 @@ from storage.exceptions import (
     PartConflict,
     PartOutOfOrder,
     PartTooLarge,
+    SourceConflict,
     TourNotFound,
 )
 
@@ -116,6 +117,7 @@ _STATUS: tuple[tuple[type[Exception], int], ...] = (
     (TourNotFound, 404),
     (PartOutOfOrder, 409),
     (PartConflict, 409),
+    (SourceConflict, 409),
     (UploadConflict, 409),
     (MemoryEmpty, 409),
     (PartTooLarge, 413),

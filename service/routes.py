@@ -32,6 +32,7 @@ from service.tum_upload import ZIP_TYPES, import_zip
 from service.uploads import receive_chunk, upload_state
 from storage._durable import temp_path
 from storage.exceptions import InvalidTour
+from storage.sources import SOURCE_PARAMETERS, SourceOptions
 from storage.tours import TOUR_ID_PATTERN
 from storage.tum import TumOptions, parse_camera
 
@@ -74,6 +75,16 @@ def _tum_options(request: Request) -> TumOptions:
         )  # fmt: skip
     except ValueError as e:
         raise InvalidTour(f"TUM import options: {e}") from None
+
+
+def _source_options(request: Request) -> SourceOptions | None:
+    """How to read an MCAP recording, from the query (``color_topic``, ``depth_topic``,
+    ``calibration_topic``, ``pose_topic``, ``camera_frame``, ``up``); None when none is given;
+    422 naming a bad value."""
+    q = request.query_params
+    if not any(k in q for k in SOURCE_PARAMETERS):
+        return None
+    return SourceOptions.from_query(q)
 
 
 def _declared(request: Request, header: str = "content-length") -> int:
@@ -127,18 +138,19 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
     s = ctx.settings
     kind = media_type(request)
     if kind in MCAP_TYPES:
+        opts = _source_options(request)
         ctx.check_bytes(_tenant(request), _declared(request))
         rec = await run_in_threadpool(ctx.create_tour, _tenant(request), None)
         try:
             tmp = ctx.store.incoming_path(rec.id)
             await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
-            ack = await run_in_threadpool(ctx.append_part, rec.id, 1, tmp)
+            ack = await run_in_threadpool(ctx.append_part, rec.id, 1, tmp, opts)
         except BaseException:
             await run_in_threadpool(ctx.delete_tour, rec.id)  # nothing stored half
             raise
         out = ack.tour
     elif kind in ZIP_TYPES:  # a zipped TUM RGB-D sequence, imported to part 1
-        opts = _tum_options(request)
+        tum_opts = _tum_options(request)
         ctx.check_bytes(_tenant(request), _declared(request))
         rec = await run_in_threadpool(ctx.create_tour, _tenant(request), None)
         try:
@@ -146,7 +158,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
             part = ctx.store.incoming_path(rec.id)
             try:
-                summary = await run_in_threadpool(import_zip, tmp, part, opts,
+                summary = await run_in_threadpool(import_zip, tmp, part, tum_opts,
                                                   4 * s.max_part_bytes)  # fmt: skip
             finally:
                 tmp.unlink(missing_ok=True)
@@ -157,6 +169,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
         out = ack.tour
         response.headers["X-Emqa-Import"] = json.dumps(dataclasses.asdict(summary))
     elif kind in ("application/json", ""):
+        opts = _source_options(request)
         raw = await receive_bytes(request, s.max_json_bytes, s.body_idle_timeout_s)
         try:
             body = TourCreate.model_validate_json(raw) if raw.strip() else TourCreate()
@@ -164,7 +177,9 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             from fastapi.exceptions import RequestValidationError
 
             raise RequestValidationError(e.errors(include_url=False)) from None
-        out = ctx.tour_out(await run_in_threadpool(ctx.create_tour, _tenant(request), body.name))
+        out = ctx.tour_out(
+            await run_in_threadpool(ctx.create_tour, _tenant(request), body.name, opts)
+        )
     else:
         raise UnsupportedMediaType(kind, ("application/json", *MCAP_TYPES, *ZIP_TYPES))
     response.headers["Location"] = f"/tours/{out.id}"
@@ -187,13 +202,14 @@ async def append_part(
                                examples=["1"])],
 ) -> PartAck:  # fmt: skip
     require_mcap(request)
+    opts = _source_options(request)
     n = int(part)
     s = ctx.settings
     await run_in_threadpool(ctx.store.check_next, tour_id, n)  # 404 / 409 before the body
     ctx.check_bytes(_tenant(request), _declared(request))
     tmp = ctx.store.incoming_path(tour_id)
     await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
-    ack = await run_in_threadpool(ctx.append_part, tour_id, n, tmp)
+    ack = await run_in_threadpool(ctx.append_part, tour_id, n, tmp, opts)
     if not ack.created:
         response.status_code = 200
     return ack
@@ -316,6 +332,7 @@ async def patch_upload(
     kind = media_type(request)
     if kind not in (*MCAP_TYPES, "application/offset+octet-stream"):
         raise UnsupportedMediaType(kind, (*MCAP_TYPES, "application/offset+octet-stream"))
+    opts = _source_options(request)
     await run_in_threadpool(ctx.store.check_next, tour_id, part)
     if request.headers.get("upload-offset") == "0":
         ctx.check_bytes(_tenant(request), _declared(request, "upload-length"))
@@ -326,7 +343,7 @@ async def patch_upload(
         response.headers["Upload-Offset"] = str(st.offset)
         if st.offset < (st.length or 0) or st.path is None:
             return UploadStatus(part=part, offset=st.offset, length=st.length, complete=False)
-        ack = await run_in_threadpool(ctx.append_part, tour_id, part, st.path)
+        ack = await run_in_threadpool(ctx.append_part, tour_id, part, st.path, opts)
     response.status_code = 201
     return UploadStatus(part=part, offset=st.offset, length=st.length, complete=True, ack=ack)
 

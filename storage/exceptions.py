@@ -12,6 +12,7 @@ __all__ = [
     "PartConflict",
     "PartOutOfOrder",
     "PartTooLarge",
+    "SourceConflict",
     "StorageError",
     "TourNotFound",
 ]
@@ -65,3 +66,19 @@ class PartTooLarge(StorageError):
         got = f" (at least {got_bytes} bytes sent)" if got_bytes is not None else ""
         super().__init__(f"a part may hold at most {limit_bytes} bytes{got}")
         self.limit_bytes, self.got_bytes = limit_bytes, got_bytes
+
+
+class SourceConflict(StorageError):
+    """A part sent with other reading options than those its tour was started with."""
+
+    def __init__(self, tour_id: str, stored: dict[str, str], sent: dict[str, str]) -> None:
+        super().__init__(
+            f"tour {tour_id!r} reads its recording with {_options(stored)} (set with its first "
+            f"part); this part asks for {_options(sent)}. Send later parts with the same "
+            "options or none"
+        )
+        self.tour_id, self.stored, self.sent = tour_id, stored, sent
+
+
+def _options(d: dict[str, str]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in sorted(d.items())) or "the defaults"

@@ -38,7 +38,19 @@ from storage.topics import (
     WORLD_FRAME,
 )
 
-__all__ = ["OWN_ROLES", "Roles", "SourceOptions", "Up", "discover", "kind_of"]
+__all__ = [
+    "OWN_ROLES",
+    "SOURCE_PARAMETERS",
+    "Roles",
+    "SourceOptions",
+    "Up",
+    "discover",
+    "kind_of",
+]
+
+SOURCE_PARAMETERS = (
+    "color_topic", "depth_topic", "calibration_topic", "pose_topic", "camera_frame", "up",
+)  # fmt: skip
 
 _IMAGE_KINDS = (SCHEMA_COMPRESSED_IMAGE, SCHEMA_RAW_IMAGE)
 _TRANSFORM_KINDS = (SCHEMA_FRAME_TRANSFORM, SCHEMA_FRAME_TRANSFORMS)
@@ -79,8 +91,7 @@ class SourceOptions:
             raise InvalidTour(
                 f"up={up!r}: expected one of {', '.join(u.value for u in Up)}"
             ) from None
-        names = ("color_topic", "depth_topic", "calibration_topic", "pose_topic", "camera_frame")
-        vals = {n: query.get(n) or None for n in names}
+        vals = {n: query.get(n) or None for n in SOURCE_PARAMETERS if n != "up"}
         return cls(**vals, up=up_axis)
 
 
@@ -224,7 +235,11 @@ def _census(src: Source, **read_kw: Any) -> dict[str, _Channel]:
                 and ch.kind in (*_IMAGE_KINDS, SCHEMA_CALIBRATION)
             ):
                 _decode_first(ch, s, r.data, ros)
-    return {c.topic: c for c, _ in by_id.values()}
+    out: dict[str, _Channel] = {}
+    for c, _ in by_id.values():  # one per topic: the one with messages
+        if c.topic not in out or c.messages > out[c.topic].messages:
+            out[c.topic] = c
+    return out
 
 
 def _is_tf(ch: _Channel) -> bool:
@@ -266,8 +281,9 @@ def discover(src: Source, opts: SourceOptions | None = None, **read_kw: Any) -> 
     opts = opts or SourceOptions()
     channels = _census(src, **read_kw)
     asked_topics = (opts.color_topic, opts.depth_topic, opts.calibration_topic, opts.pose_topic)
-    own = channels.get(COLOR_TOPIC)
-    if all(a is None for a in asked_topics) and own is not None and own.encoding != "cdr":
+    own = [channels[t] for t in (COLOR_TOPIC, DEPTH_TOPIC, CALIBRATION_TOPIC, POSE_TOPIC)
+           if t in channels and channels[t].encoding != "cdr"]  # fmt: skip
+    if all(a is None for a in asked_topics) and own:  # our own format (perhaps broken)
         roles = OWN_ROLES
         if opts.camera_frame is not None:
             roles = replace(roles, camera_frame=opts.camera_frame,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import re
 import secrets
 import shutil
@@ -28,8 +29,17 @@ from pathlib import Path
 
 import numpy as np
 
+from storage._checks import ConventionCheck
 from storage._durable import commit, fsync_dir
-from storage.exceptions import InvalidTour, PartConflict, PartOutOfOrder, TourNotFound
+from storage._up import up_rotation
+from storage.exceptions import (
+    InvalidTour,
+    PartConflict,
+    PartOutOfOrder,
+    SourceConflict,
+    TourNotFound,
+)
+from storage.sources import OWN_ROLES, Roles, SourceOptions, Up, discover
 from storage.tourfile import TourFrame, read_frames
 
 __all__ = [
@@ -57,7 +67,8 @@ CREATE TABLE IF NOT EXISTS tours (
     parts_in_memory INTEGER NOT NULL DEFAULT 0,
     frames_in_memory INTEGER NOT NULL DEFAULT 0,
     last_error TEXT,
-    tenant TEXT NOT NULL DEFAULT 'local'
+    tenant TEXT NOT NULL DEFAULT 'local',
+    source TEXT
 );
 CREATE TABLE IF NOT EXISTS parts (
     tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
@@ -137,6 +148,7 @@ class PartScan:
 
     stamps_ns: list[int]
     positions: list[tuple[float, float, float]] | None = None
+    roles: Roles | None = None  # how the part was read (with the up rotation found)
 
 
 def sha256_file(path: Path) -> str:
@@ -147,17 +159,47 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+_FLOOR_POINTS_PER_FRAME = 200
+_MAX_FLOOR_POINTS = 20_000
+
+
+def _floor_sample(frame: TourFrame, rng: np.random.Generator) -> np.ndarray:
+    """(<= 200, 3) world points of the lower half of the frame (for up=auto)."""
+    h = frame.depth_m.shape[0]
+    v, u = np.nonzero(frame.depth_m[h // 2 :] > 0)
+    if len(v) == 0:
+        return np.zeros((0, 3))
+    pick = rng.choice(len(v), min(len(v), _FLOOR_POINTS_PER_FRAME), replace=False)
+    v, u = v[pick] + h // 2, u[pick]
+    z = frame.depth_m[v, u].astype(np.float64)
+    i = frame.intr
+    cam = np.stack([(u - i.cx) / i.fx * z, (v - i.cy) / i.fy * z, z], 1)  # (N, 3) optical
+    return cam @ frame.c2w[:3, :3].T + frame.c2w[:3, 3]
+
+
 def scan_part(
     path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.04,
     max_pixels: int = 4096 * 4096, max_frames: int = 1 << 30,
+    source: SourceOptions | Roles | None = None,
 ) -> PartScan:  # fmt: skip
     """Read every frame of a part strictly (CRCs checked, any unusable frame refused, images
-    decoded, at most ``max_pixels`` an image and ``max_frames`` in all); InvalidTour names the
-    first problem."""
+    decoded, at most ``max_pixels`` an image and ``max_frames`` in all) and check its
+    conventions (``storage._checks``); InvalidTour names the first problem.
+
+    ``source``: how to read it: the ``Roles`` a tour keeps, or options to ``discover`` them
+    (then the up rotation is found here, from these frames, and returned in ``roles``).
+    """
+    roles = source if isinstance(source, Roles) else discover(path, source)
+    fixed = isinstance(source, Roles)
+    read_as = roles.with_rotation(np.eye(3))  # the rotation applies to the positions below
     stamps: list[int] = []
     positions: list[tuple[float, float, float]] = []
+    check = ConventionCheck()
+    c2ws: list[np.ndarray] = []
+    floor: list[np.ndarray] = []
+    rng = np.random.default_rng(0)
     for frame in read_frames(
-        path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s
+        path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s, roles=read_as
     ):
         if frame.intr.width * frame.intr.height > max_pixels:
             raise InvalidTour(f"frame {len(stamps)} is {frame.intr.width}x{frame.intr.height}: "
@@ -167,9 +209,28 @@ def scan_part(
         if stamps and frame.stamp_ns <= stamps[-1]:
             raise InvalidTour(f"two colour frames at {frame.stamp_ns} ns; stamps must increase")
         stamps.append(frame.stamp_ns)
-        x, y, z = (float(v) for v in frame.c2w[:3, 3])
+        check.add(frame.rgb, frame.depth_m, frame.intr, frame.c2w)
+        c2ws.append(frame.c2w)
+        room = len(floor) * _FLOOR_POINTS_PER_FRAME < _MAX_FLOOR_POINTS
+        if roles.up is Up.AUTO and not fixed and room:
+            floor.append(_floor_sample(frame, rng))
+    problems = check.problems()
+    if problems:
+        raise InvalidTour("; ".join(problems))
+    if not fixed:
+        pts = np.concatenate(floor) if floor else None
+        roles = roles.with_rotation(up_rotation(roles.up, c2ws, pts))
+    rot = roles.rotation
+    for c2w in c2ws:
+        x, y, z = (float(v) for v in rot @ c2w[:3, 3])
         positions.append((x, y, z))
-    return PartScan(stamps, positions)
+    return PartScan(stamps, positions, roles)
+
+
+def _source_json(opts: SourceOptions | None, roles: Roles | None) -> str:
+    o = None if opts is None else opts.to_dict()
+    r = None if roles is None else json.loads(roles.to_json())
+    return json.dumps({"options": o, "roles": r})
 
 
 def _record(row: sqlite3.Row) -> TourRecord:
@@ -210,6 +271,8 @@ class TourStore:
             self._db.execute(
                 f"ALTER TABLE tours ADD COLUMN tenant TEXT NOT NULL DEFAULT '{LOCAL_TENANT}'"
             )
+        if "source" not in {r["name"] for r in self._db.execute("PRAGMA table_info(tours)")}:
+            self._db.execute("ALTER TABLE tours ADD COLUMN source TEXT")
         self._lock = threading.RLock()
         self._append_locks: dict[str, threading.Lock] = {}
 
@@ -326,11 +389,13 @@ class TourStore:
             )
 
     def add_part(
-        self, tour_id: str, part: int, tmp: Path, scan: PartScan
-    ) -> tuple[PartRecord, bool]:
+        self, tour_id: str, part: int, tmp: Path, scan: PartScan,
+        options: SourceOptions | None = None,
+    ) -> tuple[PartRecord, bool]:  # fmt: skip
         """Store the validated part file ``tmp`` as part ``part``; (record, True) when stored
         now, (the stored record, False) when the same bytes were stored before. ``tmp`` is
-        consumed either way."""
+        consumed either way. The first part stored keeps how it was read (``scan.roles``, and
+        the ``options`` asked) for the tour's later parts."""
         try:
             sha, size = sha256_file(tmp), tmp.stat().st_size
             with self._append_lock(tour_id):
@@ -368,6 +433,10 @@ class TourStore:
                         "WHERE id = ?",
                         (part, new.frames, new.last_stamp_ns, tour_id),
                     )
+                    if scan.roles is not None and self.roles(tour_id) is None:
+                        opts = self.source(tour_id)[0] or options
+                        db.execute("UPDATE tours SET source = ? WHERE id = ?",
+                                   (_source_json(opts, scan.roles), tour_id))  # fmt: skip
                 return new, True
         finally:
             tmp.unlink(missing_ok=True)
@@ -375,6 +444,44 @@ class TourStore:
     def _append_lock(self, tour_id: str) -> threading.Lock:
         with self._lock:
             return self._append_locks.setdefault(tour_id, threading.Lock())
+
+    # -- how a tour's recording is read ---------------------------------------------------
+    def source(self, tour_id: str) -> tuple[SourceOptions | None, Roles | None]:
+        """The options a tour was started with and the roles its first part resolved (None
+        for either when not set: a tour of our own format made before they were kept)."""
+        rows = self._query("SELECT source FROM tours WHERE id = ?", (tour_id,))
+        if not rows:
+            raise TourNotFound(tour_id)
+        if rows[0]["source"] is None:
+            return None, None
+        d = json.loads(rows[0]["source"])
+        opts = SourceOptions.from_query(d["options"]) if d.get("options") is not None else None
+        roles = Roles.from_json(json.dumps(d["roles"])) if d.get("roles") is not None else None
+        return opts, roles
+
+    def roles(self, tour_id: str) -> Roles | None:
+        return self.source(tour_id)[1]
+
+    def set_options(self, tour_id: str, opts: SourceOptions) -> None:
+        """Keep the options a tour's recording is read with (before its first part)."""
+        with self._tx() as db:
+            db.execute("UPDATE tours SET source = ? WHERE id = ?",
+                       (_source_json(opts, None), tour_id))  # fmt: skip
+
+    def read_source(self, tour_id: str, asked: SourceOptions | None) -> SourceOptions | Roles:
+        """How to read a new part: the tour's roles once its first part set them (options
+        sent again must be the same: SourceConflict otherwise), else the options."""
+        opts, roles = self.source(tour_id)
+        if asked is not None and opts is not None and asked != opts:
+            raise SourceConflict(tour_id, opts.to_dict(), asked.to_dict())
+        if asked is not None and opts is None and roles is not None and asked != SourceOptions():
+            raise SourceConflict(tour_id, SourceOptions().to_dict(), asked.to_dict())
+        if roles is not None:
+            return roles
+        return opts or asked or SourceOptions()
+
+    def _read(self, tour_id: str, part: int) -> Iterator[TourFrame]:
+        return read_frames(self.part_path(tour_id, part), roles=self.roles(tour_id) or OWN_ROLES)
 
     # -- frames ---------------------------------------------------------------------------
     def frame_stamps(self, tour_id: str, indices: list[int]) -> dict[int, int]:
@@ -419,7 +526,7 @@ class TourStore:
             hit = {i for i in want if p.first_frame <= i < p.first_frame + p.frames}
             if not hit:
                 continue
-            for k, frame in enumerate(read_frames(self.part_path(tour_id, p.part))):
+            for k, frame in enumerate(self._read(tour_id, p.part)):
                 if p.first_frame + k in hit:
                     frame.index = p.first_frame + k
                     out[frame.index] = frame
@@ -432,7 +539,7 @@ class TourStore:
         rec = self.stored_part(tour_id, part)
         if rec is None:
             raise TourNotFound(tour_id)
-        for k, frame in enumerate(read_frames(self.part_path(tour_id, part))):
+        for k, frame in enumerate(self._read(tour_id, part)):
             frame.index = rec.first_frame + k
             yield frame
 
