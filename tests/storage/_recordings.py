@@ -376,12 +376,13 @@ def write_ros2(
     quat_order: str = "xyzw",
     depth_scale: float = 1.0,
     calibration: bool = True,
-    camera_frame: str = OPTICAL,
+    static: bool = True,
 ) -> Path:
     """The frames as a ROS 2 bag: /camera/color/image_raw (Image ``color`` or
     CompressedImage png), /camera/depth/image_rect_raw, /camera/color/camera_info; poses
     ``pose``: 'tf' (the chain on /tf and /tf_static), 'pose_stamped' (/camera/pose of the
-    optical frame in map) or 'odometry' (/odom map -> base_link, plus the static part)."""
+    optical frame in map) or 'odometry' (/odom map -> base_link, plus the static part);
+    ``static=False`` leaves /tf_static out."""
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
         sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
@@ -459,7 +460,7 @@ def write_ros2(
             )
             c2w = f.c2w if edit_pose is None else edit_pose(f.c2w)
             links = chain_transforms(c2w, i)
-            if i == 0 and pose in ("tf", "odometry"):
+            if i == 0 and pose in ("tf", "odometry") and static:
                 w.write_message(
                     "/tf_static",
                     sch["tf2_msgs/msg/TFMessage"],
