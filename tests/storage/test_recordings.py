@@ -25,7 +25,7 @@ LOSSLESS = ("png", "rgb8", "bgr8")
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
-    whole, _ = make_parts(tmp_path_factory.mktemp("rec-src"), frames=24, parts=1)
+    whole, _ = make_parts(tmp_path_factory.mktemp("rec-src"), frames=16, parts=1)
     return whole, list(read_frames(whole))
 
 

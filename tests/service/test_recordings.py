@@ -1,0 +1,96 @@
+"""Recordings as they come, through the HTTP API: a ROS 2 bag of the test tour gives the same
+map and answers as our own file; reading options are kept for later parts and restarts."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from storage.tourfile import read_frames
+from tests.service._helpers import MCAP, create_with_parts, wait_ready
+from tests.storage._recordings import OPTICAL, write_ros2
+
+QUESTIONS = ["where did you see the chair", "where did you last see the table"]
+
+
+@pytest.fixture(scope="module")
+def ros_parts(tour, tmp_path_factory):
+    """The test tour's frames as ROS 2 bags, cut where its own parts are cut."""
+    d = tmp_path_factory.mktemp("ros")
+    out = {}
+    for pose in ("pose_stamped", "tf"):
+        paths = []
+        for k, part in enumerate(tour.parts):
+            frames = list(read_frames(part))
+            paths.append(write_ros2(frames, d / f"{pose}-{k + 1}.mcap", pose=pose))
+        out[pose] = paths
+    return out
+
+
+def _answers(client, tour_id: str) -> list:
+    out = []
+    for q in QUESTIONS:
+        r = client.post(f"/tours/{tour_id}/ask", json={"question": q})
+        assert r.status_code == 200, r.text
+        out.append(r.json()["topdown"])
+    return out
+
+
+def test_a_ros2_recording_gives_the_same_map_and_answers(client, tour, ros_parts) -> None:
+    """test that the same frames as a ROS 2 bag (found by schema) give our file's memory."""
+    ours = create_with_parts(client, tour.parts)
+    theirs = create_with_parts(client, ros_parts["pose_stamped"])
+    for tour_id in (ours, theirs):
+        assert wait_ready(client, tour_id)["status"] == "ready"
+    a, b = (client.get(f"/tours/{t}").json() for t in (ours, theirs))
+    assert (a["frames"], a["map"]) == (b["frames"], b["map"])
+    assert (
+        client.get(f"/tours/{ours}/map.png").content
+        == client.get(f"/tours/{theirs}/map.png").content
+    )
+    assert _answers(client, ours) == _answers(client, theirs)
+
+
+def test_reading_options_are_kept_for_later_parts_and_restarts(settings, ros_parts) -> None:
+    """test that the first part's options read the later parts, other options are refused
+    (409), and a restarted server reads the stored parts the same way."""
+    parts = ros_parts["tf"]
+    with TestClient(create_app(settings)) as client:
+        query = f"camera_frame={OPTICAL}&pose_topic=/tf"
+        r = client.post(f"/tours?{query}", content=parts[0].read_bytes(), headers=MCAP)
+        assert r.status_code == 201, r.text
+        tour_id = r.json()["id"]
+        r = client.post(f"/tours/{tour_id}/frames?part=2", content=parts[1].read_bytes(),
+                        headers=MCAP)  # fmt: skip
+        assert r.status_code == 201, r.text
+        r = client.post(f"/tours/{tour_id}/frames?part=3&up=y", content=parts[2].read_bytes(),
+                        headers=MCAP)  # fmt: skip
+        assert r.status_code == 409, r.text
+        assert r.json()["error"] == "SourceConflict" and "up=y" in r.json()["message"]
+        assert wait_ready(client, tour_id)["status"] == "ready"
+        jpg = client.get(f"/tours/{tour_id}/frames/20.jpg").content
+        path = client.get(f"/tours/{tour_id}/trajectory.png").content
+    with TestClient(create_app(settings)) as client:
+        assert client.get(f"/tours/{tour_id}").json()["frames"] == 32
+        assert client.get(f"/tours/{tour_id}/frames/20.jpg").content == jpg
+        assert client.get(f"/tours/{tour_id}/trajectory.png").content == path
+        r = client.post(f"/tours/{tour_id}/frames?part=3", content=parts[2].read_bytes(),
+                        headers=MCAP)  # fmt: skip
+        assert r.status_code == 201, r.text
+
+
+def test_a_recording_that_does_not_fit_is_refused_naming_what_is_missing(
+    client, tour, tmp_path
+) -> None:
+    """test that a bag whose tf chain does not reach the camera answers 422 naming it, and a
+    bad option value answers 422 too; nothing is stored."""
+    frames = list(read_frames(tour.parts[0]))
+    bad = write_ros2(frames, tmp_path / "bad.mcap", static=False)
+    r = client.post("/tours", content=bad.read_bytes(), headers=MCAP)
+    assert r.status_code == 422, r.text
+    msg = r.json()["message"]
+    assert f"no pose for camera frame {OPTICAL!r}; /tf have: base_link, map, odom" in msg
+    r = client.post("/tours?up=sideways", content=bad.read_bytes(), headers=MCAP)
+    assert r.status_code == 422 and "up='sideways'" in r.json()["message"]
+    assert client.get("/tours").json()["total"] == 0
