@@ -73,9 +73,10 @@ def _raw_pixels(msg: dict[str, Any], dtype: str, channels: int, what: str) -> np
     if rows.size < step * h:  # the last row may lack its padding
         rows = np.concatenate([rows, np.zeros(step * h - rows.size, np.uint8)])
     rows = rows.reshape(h, step)[:, : w * item]  # (H, W*item) bytes without padding
-    if msg.get("is_bigendian") and np.dtype(dtype).itemsize > 1:
-        dtype = np.dtype(dtype).newbyteorder(">")
-    return np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels)
+    dt = np.dtype(dtype)
+    if msg.get("is_bigendian") and dt.itemsize > 1:  # ROS 2 Image may say so
+        dt = dt.newbyteorder(">")
+    return np.ascontiguousarray(rows).view(dt).reshape(h, w, channels)
 
 
 def _decode_color(schema: str, msg: dict[str, Any], what: str) -> np.ndarray:

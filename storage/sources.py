@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import enum
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -112,7 +112,6 @@ class Roles:
     only_edge: tuple[str, str] | None = None
     up: Up = Up.Z
     up_rotation: tuple[float, ...] = _IDENTITY
-    notes: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def rotation(self) -> np.ndarray:
@@ -136,9 +135,7 @@ class Roles:
         return None
 
     def to_json(self) -> str:
-        d = asdict(self)
-        d.pop("notes")
-        return json.dumps(d, sort_keys=True)
+        return json.dumps(asdict(self), sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> Roles:

@@ -377,12 +377,13 @@ def write_ros2(
     depth_scale: float = 1.0,
     calibration: bool = True,
     static: bool = True,
+    big_endian: bool = False,
 ) -> Path:
     """The frames as a ROS 2 bag: /camera/color/image_raw (Image ``color`` or
     CompressedImage png), /camera/depth/image_rect_raw, /camera/color/camera_info; poses
     ``pose``: 'tf' (the chain on /tf and /tf_static), 'pose_stamped' (/camera/pose of the
     optical frame in map) or 'odometry' (/odom map -> base_link, plus the static part);
-    ``static=False`` leaves /tf_static out."""
+    ``static=False`` leaves /tf_static out; ``big_endian`` writes depth big-endian."""
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
         sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
@@ -443,6 +444,9 @@ def write_ros2(
                     publish_time=t,
                 )
             data, step = depth_bytes(f.depth_m, depth, depth_scale)
+            if big_endian:
+                dt = "<f4" if depth == "32FC1" else "<u2"
+                data = np.frombuffer(data, dt).byteswap().tobytes()
             w.write_message(
                 "/camera/depth/image_rect_raw",
                 sch["sensor_msgs/msg/Image"],
@@ -451,7 +455,7 @@ def write_ros2(
                     "height": h,
                     "width": wd,
                     "encoding": depth,
-                    "is_bigendian": 0,
+                    "is_bigendian": int(big_endian),
                     "step": step,
                     "data": data,
                 },

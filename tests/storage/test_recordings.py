@@ -55,6 +55,7 @@ VARIANTS = {
     "ros2 png mono16 PoseStamped": ("ros", dict(color="png", depth="mono16",
                                                 pose="pose_stamped")),
     "ros2 rgb8 32FC1 Odometry": ("ros", dict(color="rgb8", depth="32FC1", pose="odometry")),
+    "ros2 rgb8 16UC1 big-endian tf chain": ("ros", dict(depth="16UC1", big_endian=True)),
 }  # fmt: skip
 
 
