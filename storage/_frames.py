@@ -323,8 +323,10 @@ class FrameAssembler:
 
     def known_frames(self) -> str:
         names = sorted(set(self.parent_of) | set(self.parent_of.values()))
-        topics = ", ".join((*self.roles.poses, *self.roles.static)) or "the pose topics"
-        return f"{topics} have: {', '.join(names) or 'no transforms'}"
+        topics = [*self.roles.poses, *self.roles.static]
+        verb = "has" if len(topics) == 1 else "have"
+        found = ", ".join(names) or "no transforms"
+        return f"{', '.join(topics) or 'the pose topics'} {verb}: {found}"
 
     def _pose(self, t: int) -> tuple[np.ndarray | None, str]:
         """The camera's c2w at ``t``, or None and why not."""

@@ -90,7 +90,7 @@ def test_a_recording_that_does_not_fit_is_refused_naming_what_is_missing(
     r = client.post("/tours", content=bad.read_bytes(), headers=MCAP)
     assert r.status_code == 422, r.text
     msg = r.json()["message"]
-    assert f"no pose for camera frame {OPTICAL!r}; /tf have: base_link, map, odom" in msg
+    assert f"no pose for camera frame {OPTICAL!r}; /tf has: base_link, map, odom" in msg
     r = client.post("/tours?up=sideways", content=bad.read_bytes(), headers=MCAP)
     assert r.status_code == 422 and "up='sideways'" in r.json()["message"]
     assert client.get("/tours").json()["total"] == 0

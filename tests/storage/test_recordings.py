@@ -136,7 +136,7 @@ MISTAKES = {
     "no calibration (foxglove)": ("fox", dict(calibration=False), "no calibration topic"),
     "tf chain without /tf_static": (
         "ros", dict(static=False),
-        f"no pose for camera frame {OPTICAL!r}; /tf have: base_link, map, odom"),
+        f"no pose for camera frame {OPTICAL!r}; /tf has: base_link, map, odom"),
 }  # fmt: skip
 
 
