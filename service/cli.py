@@ -239,6 +239,44 @@ def _cmd_import_tum(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import_mcap(args: argparse.Namespace) -> int:
+    """Another tool's MCAP recording, read as the ingest reads it, written as our own tour."""
+    from storage.exceptions import InvalidTour
+    from storage.sources import SourceOptions, Up
+    from storage.tourfile import ColorFormat, TourWriter, read_frames
+    from storage.tours import scan_part
+
+    opts = SourceOptions(color_topic=args.color_topic, depth_topic=args.depth_topic,
+                         calibration_topic=args.calibration_topic, pose_topic=args.pose_topic,
+                         camera_frame=args.camera_frame, up=Up(args.up))  # fmt: skip
+    src, out = Path(args.file), Path(args.out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        scan = scan_part(src, tolerance_s=args.max_dt, max_pose_gap_s=2 * args.max_dt,
+                         source=opts)  # fmt: skip
+        assert scan.roles is not None
+        progress = _Progress(f"mcap {src.name}")
+        with TourWriter(tmp, color_format=ColorFormat.PNG, depth_encoding="32FC1") as w:
+            frames = read_frames(src, tolerance_s=args.max_dt, max_pose_gap_s=2 * args.max_dt,
+                                 roles=scan.roles)  # fmt: skip
+            for i, frame in enumerate(frames):
+                frame.index = i
+                w.write_frame(frame)
+                progress(i + 1, len(scan.stamps_ns))
+        tmp.replace(out)
+    except InvalidTour as e:
+        sys.stderr.write(f"emqa: error: {src}: {e.reason}\n")
+        return 1
+    finally:
+        tmp.unlink(missing_ok=True)
+    r = scan.roles
+    print(json.dumps({"frames": len(scan.stamps_ns), "color": r.color, "depth": r.depth,
+                      "calibration": r.calibration, "poses": [*r.poses, *r.static],
+                      "camera_frame": r.camera_frame, "up": r.up.value,
+                      "up_rotation": list(r.up_rotation), "out": str(out)}))  # fmt: skip
+    return 0
+
+
 def _cmd_keys_add(args: argparse.Namespace) -> int:
     from service.auth import add_key
 
@@ -360,6 +398,16 @@ def _parser() -> argparse.ArgumentParser:
         help="the world's up axis (auto: from the cameras' mean down direction)",
     )
     tum.set_defaults(func=_cmd_import_tum)
+    mc = imp.add_parser("mcap", help="another tool's MCAP (Foxglove schemas, ROS 2) as a tour, "
+                        "read and checked as the ingest does")  # fmt: skip
+    mc.add_argument("file", help="the recording (.mcap)")
+    mc.add_argument("--out", required=True, help="output .mcap (png colour, 32FC1 depth)")
+    for opt in ("color-topic", "depth-topic", "calibration-topic", "pose-topic", "camera-frame"):
+        mc.add_argument(f"--{opt}", default=None, help="as the ingest's query parameter")
+    mc.add_argument("--up", choices=("z", "y", "-y", "auto"), default="z",
+                    help="the world's up axis (auto: cameras and the floor plane)")  # fmt: skip
+    mc.add_argument("--max-dt", type=float, default=0.02, help="colour-depth association, s")
+    mc.set_defaults(func=_cmd_import_mcap)
 
     keys = sub.add_parser("keys", help="API keys of tenants").add_subparsers(
         dest="keys", required=True

@@ -3,10 +3,14 @@ map and answers as our own file; reading options are kept for later parts and re
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
+from service.cli import main
 from storage.tourfile import read_frames
 from tests.service._helpers import MCAP, create_with_parts, wait_ready
 from tests.storage._recordings import OPTICAL, write_ros2
@@ -68,6 +72,12 @@ def test_reading_options_are_kept_for_later_parts_and_restarts(settings, ros_par
                         headers=MCAP)  # fmt: skip
         assert r.status_code == 409, r.text
         assert r.json()["error"] == "SourceConflict" and "up=y" in r.json()["message"]
+        body = parts[2].read_bytes()
+        headers = {"content-type": "application/offset+octet-stream", "Upload-Offset": "0",
+                   "Upload-Length": str(len(body))}  # fmt: skip
+        r = client.patch(f"/tours/{tour_id}/uploads/3?camera_frame=camera_link", content=body,
+                         headers=headers)  # fmt: skip
+        assert r.status_code == 409 and "camera_frame=camera_link" in r.json()["message"], r.text
         assert wait_ready(client, tour_id)["status"] == "ready"
         jpg = client.get(f"/tours/{tour_id}/frames/20.jpg").content
         path = client.get(f"/tours/{tour_id}/trajectory.png").content
@@ -94,3 +104,19 @@ def test_a_recording_that_does_not_fit_is_refused_naming_what_is_missing(
     r = client.post("/tours?up=sideways", content=bad.read_bytes(), headers=MCAP)
     assert r.status_code == 422 and "up='sideways'" in r.json()["message"]
     assert client.get("/tours").json()["total"] == 0
+
+
+def test_emqa_import_mcap_writes_our_tour_of_a_ros2_bag(tour, ros_parts, tmp_path, capsys) -> None:
+    """test that `emqa import mcap` turns a bag into our format with the same frames, and
+    refuses a bag that does not fit (exit 1, the reason on stderr)."""
+    out = tmp_path / "ours.mcap"
+    assert main(["import", "mcap", str(ros_parts["tf"][0]), "--out", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["poses"] == ["/tf", "/tf_static"] and report["camera_frame"] == OPTICAL
+    for a, b in zip(read_frames(tour.parts[0]), read_frames(out), strict=True):
+        assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth_m, b.depth_m)
+        np.testing.assert_allclose(b.c2w, a.c2w, atol=1e-6)
+    bad = write_ros2(list(read_frames(tour.parts[0])), tmp_path / "bad.mcap", calibration=False)
+    assert main(["import", "mcap", str(bad), "--out", str(tmp_path / "no.mcap")]) == 1
+    assert "no calibration topic" in capsys.readouterr().err
+    assert not (tmp_path / "no.mcap").exists()
