@@ -98,6 +98,22 @@ TourId = Annotated[str, Path(pattern=TOUR_ID_PATTERN, description="16 hex digits
                              examples=["3f9c0a1b2c3d4e5f"])]  # fmt: skip
 
 
+_SOURCE_DOC = {
+    "color_topic": "the colour image topic (when several fit; default: found by schema)",
+    "depth_topic": "the depth image topic",
+    "calibration_topic": "the camera calibration topic",
+    "pose_topic": "the moving pose topic (tf_static topics are always added)",
+    "camera_frame": "the camera's optical frame (default: the colour images' frame_id)",
+    "up": "the world's up axis: z (default), y, -y, auto (cameras and floor plane)",
+}
+_SOURCE_PARAMS: list[dict[str, Any]] = [
+    {"name": n, "in": "query", "required": False, "description": _SOURCE_DOC[n],
+     "schema": {"type": "string", "enum": ["z", "y", "-y", "auto"]} if n == "up"
+     else {"type": "string"}}
+    for n in SOURCE_PARAMETERS
+]  # fmt: skip
+
+
 def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {c: {"model": ErrorBody} for c in codes}
 
@@ -132,7 +148,8 @@ def health(ctx: Ctx, request: Request) -> Health:
     "/tours", status_code=201, response_model=TourOut, summary="create a tour",
     description="A JSON body (or none) creates an empty tour; an MCAP body "
     "(application/octet-stream, streamed) creates the tour with it as part 1.",
-    openapi_extra={"requestBody": _CREATE_BODY}, responses=_errors(400, 403, 409, 413, 415, 422),
+    openapi_extra={"requestBody": _CREATE_BODY, "parameters": _SOURCE_PARAMS},
+    responses=_errors(400, 403, 409, 413, 415, 422),
 )  # fmt: skip
 async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut:
     s = ctx.settings
@@ -192,7 +209,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
     description="Parts are numbered from 1. The part is durable when answered (201). Sending "
     "a stored part again with the same bytes changes nothing (200); a gap or other bytes "
     "under a stored number is refused (409).",
-    openapi_extra={"requestBody": _MCAP_BODY},
+    openapi_extra={"requestBody": _MCAP_BODY, "parameters": _SOURCE_PARAMS},
     responses={200: {"model": PartAck, "description": "already stored"},
                **_errors(404, 408, 409, 413, 415, 422)},
 )  # fmt: skip
@@ -322,7 +339,7 @@ def get_upload(ctx: Ctx, tour_id: TourId, part: Part) -> UploadStatus:
     openapi_extra={"requestBody": _MCAP_BODY, "parameters": [
         {"name": h, "in": "header", "required": True,
          "schema": {"type": "integer", "minimum": 1 if h == "Upload-Length" else 0}}
-        for h in ("Upload-Length", "Upload-Offset")]},
+        for h in ("Upload-Length", "Upload-Offset")] + _SOURCE_PARAMS},
     responses={201: {"model": UploadStatus, "description": "the part is complete and stored"},
                **_errors(400, 404, 408, 409, 413, 415, 422)},
 )  # fmt: skip
