@@ -8,10 +8,11 @@ these the data shows:
 - **depth units**: the median valid depth of indoor RGB-D is 0.5-10 m; above 20 it is
   millimetres (or another unit) read as metres, below 0.05 metres written as millimetres;
 - **pose consistency**: the points of a frame, carried to the next frame's camera by the two
-  poses, must land where that camera saw the same surface (same depth and brightness within a
-  tolerance). A pose that is inverted, a quaternion in the wrong order, a camera frame that is
-  not the optical one, or poses of another sensor make consecutive frames disagree. The check
-  needs frames that overlap (a camera that moves less than its field of view between frames).
+  poses, must land where that camera saw the same surface (same depth within 3 cm + 3 %, same
+  brightness relative to each frame's median within 20 %). A pose that is inverted, a
+  quaternion in the wrong order, a camera frame that is not the optical one, or poses of
+  another sensor make consecutive frames disagree. The check needs frames that overlap (a
+  camera that moves less than its field of view between frames).
 
 What the data cannot show is documented in docs/tour-format.md ("Ambiguities").
 """
@@ -30,7 +31,7 @@ _MAX_MEDIAN_DEPTH_M = 20.0
 _MIN_MEDIAN_DEPTH_M = 0.05
 _MIN_POINTS = 50  # carried points in view for a pair to count
 _MIN_PAIRS = 3
-_MIN_AGREEMENT = 0.5  # median agreeing fraction over pairs (measured: 0.99 right, <= 0.36 wrong)
+_MIN_AGREEMENT = 0.5  # median agreeing fraction over pairs (measured: 0.99 right, <= 0.24 wrong)
 
 
 class _Sample:
@@ -50,10 +51,12 @@ class _Sample:
         cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1)
         self.world = cam @ c2w[:3, :3].T + c2w[:3, 3]  # (N, 3)
         self.values = grey[v, u]  # (N,)
+        self.grey_median = max(float(np.median(grey)), 1.0)
 
 
 def _agreement(a: _Sample, b: _Sample) -> float | None:
-    """Fraction of a's points that b's camera sees at the same depth and brightness."""
+    """Fraction of a's points that b's camera sees at the same depth (3 cm + 3 %) and
+    brightness (within 20 %, each frame's grey divided by its median: exposure may change)."""
     w2c = np.linalg.inv(b.c2w)
     cam = a.world @ w2c[:3, :3].T + w2c[:3, 3]  # (N, 3) in b's optical frame
     z = cam[:, 2]
@@ -68,9 +71,10 @@ def _agreement(a: _Sample, b: _Sample) -> float | None:
     has = seen > 0
     if has.sum() < _MIN_POINTS:
         return None
-    depth_ok = np.abs(seen[has] - zp[has]) < 0.05 + 0.05 * zp[has]
-    grey_ok = np.abs(b.grey[v[has], u[has]] - a.values[front][inside][has]) < 25.0
-    return float(np.mean(depth_ok & grey_ok))
+    depth_ok = np.abs(seen[has] - zp[has]) < 0.03 + 0.03 * zp[has]
+    grey_a = a.values[front][inside][has] / a.grey_median
+    grey_b = b.grey[v[has], u[has]] / b.grey_median
+    return float(np.mean(depth_ok & (np.abs(grey_a - grey_b) < 0.2)))
 
 
 class ConventionCheck:

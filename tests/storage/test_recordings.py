@@ -4,6 +4,7 @@ sentence naming them."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from models.pipeline import Pipeline
 from service.engine import _TINY_ENCODER, _TINY_LINGUNET_WIDTH, _TINY_MEMORY, _frames
 from storage.exceptions import InvalidTour
 from storage.sources import OWN_ROLES, SourceOptions, Up, discover
-from storage.tourfile import read_frames, read_ground_truth
+from storage.tourfile import TourWriter, read_frames, read_ground_truth
 from storage.tours import scan_part
 from tests.service._tours import make_parts
 from tests.storage._recordings import LINK_TO_OPTICAL, OPTICAL, write_foxglove, write_ros2
@@ -164,3 +165,29 @@ def test_topics_are_chosen_by_name_when_asked_and_refused_when_unknown(source, t
     # camera_link is the optical frame turned: its pose differs from the camera's by that turn
     link = back[0].c2w[:3, :3].T @ frames[0].c2w[:3, :3]
     np.testing.assert_allclose(link, LINK_TO_OPTICAL[:3, :3], atol=1e-9)
+
+
+def test_the_consistency_check_stands_exposure_changes_and_depth_noise(source, tmp_path) -> None:
+    """test that right poses with changing exposure, noisy depth and holes pass the check and
+    the same frames with inverted poses do not."""
+    _, frames = source
+    rng = np.random.default_rng(1)
+    noisy = []
+    for f in frames:
+        rgb = np.clip(f.rgb * rng.uniform(0.7, 1.3), 0, 255).astype(np.uint8)
+        depth = f.depth_m * (1 + rng.normal(0, 0.01, f.depth_m.shape)).astype(np.float32)
+        depth[rng.random(depth.shape) < 0.1] = 0.0
+        noisy.append(dataclasses.replace(f, rgb=rgb, depth_m=depth))
+    for inverted in (False, True):
+        edit = (
+            [dataclasses.replace(f, c2w=np.linalg.inv(f.c2w)) for f in noisy] if inverted else noisy
+        )
+        path = tmp_path / f"noisy-{inverted}.mcap"
+        with TourWriter(path) as w:
+            for f in edit:
+                w.write_frame(f)
+        if inverted:
+            with pytest.raises(InvalidTour, match="consecutive frames do not agree"):
+                scan_part(path)
+        else:
+            assert len(scan_part(path).stamps_ns) == len(frames)
