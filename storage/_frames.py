@@ -201,6 +201,9 @@ class FrameAssembler:
         self._last_index = -1
         self._ros = Ros2Decoder()
         self._camera = roles.camera_frame
+        for parent, child, t, q in roles.static_transforms:  # kept from the tour's first part
+            self.static[(parent, child)] = {"translation": list(t), "rotation": list(q)}
+            self.parent_of[child] = parent
 
     def _decode(self, topic: str, schema: Schema | None, encoding: str, message: Message):
         name = schema.name if schema is not None else ""

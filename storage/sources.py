@@ -99,7 +99,8 @@ class SourceOptions:
 class Roles:
     """The resolved reading of a recording: topics per role, the camera's frame, the frame
     its chain of transforms ends at (None: the root of the tree), the transforms accepted on the
-    pose topics (None: all), and the world rotation that makes +z up (row-major 3x3)."""
+    pose topics (None: all), the world rotation that makes +z up (row-major 3x3), and the static
+    transforms seen in the first part."""
 
     color: str
     depth: str
@@ -112,6 +113,9 @@ class Roles:
     only_edge: tuple[str, str] | None = None
     up: Up = Up.Z
     up_rotation: tuple[float, ...] = _IDENTITY
+    # (parent, child, translation xyz, rotation xyzw) of the static transforms the first part
+    # had (/tf_static is often recorded once: later parts may lack it)
+    static_transforms: tuple[tuple[str, str, tuple[float, ...], tuple[float, ...]], ...] = ()
 
     @property
     def rotation(self) -> np.ndarray:
@@ -145,6 +149,9 @@ class Roles:
         d["up"] = Up(d["up"])
         if d.get("only_edge") is not None:
             d["only_edge"] = tuple(d["only_edge"])
+        d["static_transforms"] = tuple(
+            (p, c, tuple(t), tuple(q)) for p, c, t, q in d.get("static_transforms", ())
+        )
         return cls(**d)
 
 

@@ -347,6 +347,7 @@ def read_frames(
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
     strict: bool = False,
     roles: Roles = OWN_ROLES,
+    static_out: dict[tuple[str, str], dict[str, Any]] | None = None,
 ) -> Iterator[TourFrame]:
     """The frames of a tour, in stamp order, streaming.
 
@@ -358,7 +359,8 @@ def read_frames(
     raises InvalidTour instead of being skipped.
 
     ``roles`` (``storage.sources.discover``) reads another recording's topics; its
-    ``up_rotation`` turns every pose into a z-up world.
+    ``up_rotation`` turns every pose into a z-up world. ``static_out`` receives the static
+    transforms read (parent, child) -> {translation, rotation} once the file is read.
     """
     census = Census()
     asm = FrameAssembler(int(tolerance_s * 1e9), int(max_pose_gap_s * 1e9), strict, roles)
@@ -384,6 +386,8 @@ def read_frames(
                 yield _frame(fields, rot)
     for fields in asm.finish():
         yield _frame(fields, rot)
+    if static_out is not None:
+        static_out.update(asm.static)
     asm.log_skips()
     if asm.emitted == 0:
         wanted = (roles.color, roles.depth, *roles.poses, roles.calibration)

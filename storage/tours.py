@@ -14,6 +14,7 @@ from 1 without gaps; sending a stored part again with the same bytes changes not
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import re
@@ -198,9 +199,11 @@ def scan_part(
     c2ws: list[np.ndarray] = []
     floor: list[np.ndarray] = []
     rng = np.random.default_rng(0)
+    static: dict[tuple[str, str], dict] = {}
     for frame in read_frames(
-        path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s, roles=read_as
-    ):
+        path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s, roles=read_as,
+        static_out=static,
+    ):  # fmt: skip
         if frame.intr.width * frame.intr.height > max_pixels:
             raise InvalidTour(f"frame {len(stamps)} is {frame.intr.width}x{frame.intr.height}: "
                               f"more than the {max_pixels} pixels allowed")  # fmt: skip
@@ -220,6 +223,16 @@ def scan_part(
     if not fixed:
         pts = np.concatenate(floor) if floor else None
         roles = roles.with_rotation(up_rotation(roles.up, c2ws, pts))
+        kept = tuple(
+            (
+                p,
+                c,
+                tuple(float(v) for v in m["translation"]),
+                tuple(float(v) for v in m["rotation"]),
+            )
+            for (p, c), m in sorted(static.items())
+        )
+        roles = dataclasses.replace(roles, static_transforms=kept)
     rot = roles.rotation
     for c2w in c2ws:
         x, y, z = (float(v) for v in rot @ c2w[:3, 3])

@@ -20,14 +20,16 @@ QUESTIONS = ["where did you see the chair", "where did you last see the table"]
 
 @pytest.fixture(scope="module")
 def ros_parts(tour, tmp_path_factory):
-    """The test tour's frames as ROS 2 bags, cut where its own parts are cut."""
+    """The test tour's frames as ROS 2 bags, cut where its own parts are cut (the static
+    transforms in the first part only)."""
     d = tmp_path_factory.mktemp("ros")
     out = {}
     for pose in ("pose_stamped", "tf"):
         paths = []
         for k, part in enumerate(tour.parts):
             frames = list(read_frames(part))
-            paths.append(write_ros2(frames, d / f"{pose}-{k + 1}.mcap", pose=pose))
+            static = k == 0  # /tf_static only in the first part, as rosbag2 records it
+            paths.append(write_ros2(frames, d / f"{pose}-{k + 1}.mcap", pose=pose, static=static))
         out[pose] = paths
     return out
 
@@ -57,8 +59,8 @@ def test_a_ros2_recording_gives_the_same_map_and_answers(client, tour, ros_parts
 
 
 def test_reading_options_are_kept_for_later_parts_and_restarts(settings, ros_parts) -> None:
-    """test that the first part's options read the later parts, other options are refused
-    (409), and a restarted server reads the stored parts the same way."""
+    """test that the first part's options (and static transforms) read the later parts, other
+    options are refused (409), and a restarted server reads the stored parts the same way."""
     parts = ros_parts["tf"]
     with TestClient(create_app(settings)) as client:
         query = f"camera_frame={OPTICAL}&pose_topic=/tf"
