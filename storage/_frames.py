@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 from collections import Counter
 from collections.abc import Iterator
 from typing import Any
@@ -382,14 +383,33 @@ class FrameAssembler:
         depth_m = _decode_depth(depth[2], depth[3], f"{r.depth} {where}")
         h, w = rgb.shape[:2]
         c = calib[3]
+        foreign = self.roles.only_edge is None
+        hint = (
+            " (the depth must be registered to the colour image: an aligned_depth_to_color "
+            "topic, see depth_topic)"
+            if foreign
+            else ""
+        )
         if depth_m.shape != (h, w) or (c["width"], c["height"]) != (w, h) or len(c["K"]) != 9:
             return self._skip(
                 f"sizes disagree: colour {w}x{h}, depth {depth_m.shape[::-1]}, "
-                f"calibration {c['width']}x{c['height']} with {len(c['K'])} K",
+                f"calibration {c['width']}x{c['height']} with {len(c['K'])} K{hint}",
                 t,
             )
+        depth_frame, color_frame = depth[3].get("frame_id"), msg.get("frame_id")
+        if foreign and depth_frame and color_frame and depth_frame != color_frame:
+            return self._skip(
+                f"the depth is in frame {depth_frame!r}, the colour in {color_frame!r}{hint}", t
+            )
         k = c["K"]
-        intr = Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), w, h)
+        fx, fy, cx, cy = (float(k[i]) for i in (0, 4, 2, 5))
+        if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+            return self._skip(
+                f"calibration ({r.calibration}) K = {list(k)} has no focal length "
+                "(an uncalibrated camera?)",
+                t,
+            )
+        intr = Intrinsics(fx, fy, cx, cy, w, h)
         inst_msg = self.tracks["instances"].nearest(t, self.tol)
         instances = None
         if inst_msg is not None:

@@ -378,12 +378,15 @@ def write_ros2(
     calibration: bool = True,
     static: bool = True,
     big_endian: bool = False,
+    depth_frame: str = OPTICAL,
+    k_scale: float = 1.0,
 ) -> Path:
     """The frames as a ROS 2 bag: /camera/color/image_raw (Image ``color`` or
     CompressedImage png), /camera/depth/image_rect_raw, /camera/color/camera_info; poses
     ``pose``: 'tf' (the chain on /tf and /tf_static), 'pose_stamped' (/camera/pose of the
     optical frame in map) or 'odometry' (/odom map -> base_link, plus the static part);
-    ``static=False`` leaves /tf_static out; ``big_endian`` writes depth big-endian."""
+    ``static=False`` leaves /tf_static out; ``big_endian`` writes depth big-endian;
+    ``depth_frame`` names the depth images' frame; ``k_scale`` multiplies the camera matrix."""
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
         sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
@@ -391,7 +394,7 @@ def write_ros2(
             t, h, wd = f.stamp_ns, f.intr.height, f.intr.width
             hdr = _header(t, OPTICAL)
             if i == 0 and calibration:
-                k = [float(v) for v in f.intr.K.ravel()]
+                k = [float(v) * k_scale for v in f.intr.K.ravel()]
                 p = [k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0]
                 w.write_message(
                     "/camera/color/camera_info",
@@ -451,7 +454,7 @@ def write_ros2(
                 "/camera/depth/image_rect_raw",
                 sch["sensor_msgs/msg/Image"],
                 {
-                    "header": hdr,
+                    "header": _header(t, depth_frame),
                     "height": h,
                     "width": wd,
                     "encoding": depth,

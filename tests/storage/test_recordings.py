@@ -135,6 +135,11 @@ MISTAKES = {
     "metres as 16UC1": ("fox", dict(depth="16UC1", depth_scale=0.001), "must be millimetres"),
     "no calibration": ("ros", dict(calibration=False), "no calibration topic"),
     "no calibration (foxglove)": ("fox", dict(calibration=False), "no calibration topic"),
+    "uncalibrated camera (K zeros)": ("ros", dict(k_scale=0.0), "has no focal length"),
+    "depth not registered to colour": (
+        "ros", dict(depth_frame="camera_depth_optical_frame"),
+        "the depth is in frame 'camera_depth_optical_frame', the colour in "
+        f"{OPTICAL!r} (the depth must be registered"),
     "tf chain without /tf_static": (
         "ros", dict(static=False),
         f"no pose for camera frame {OPTICAL!r}; /tf has: base_link, map, odom"),
