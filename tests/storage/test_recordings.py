@@ -11,9 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from mcap.records import Channel, Message, Schema
+from mcap.writer import Writer
 
 from models.pipeline import Pipeline
 from service.engine import _TINY_ENCODER, _TINY_LINGUNET_WIDTH, _TINY_MEMORY, _frames
+from storage._mcapstream import iter_records
 from storage.exceptions import InvalidTour
 from storage.sources import OWN_ROLES, SourceOptions, Up, discover
 from storage.tourfile import TourWriter, read_frames, read_ground_truth
@@ -196,3 +199,43 @@ def test_the_consistency_check_stands_exposure_changes_and_depth_noise(source, t
                 scan_part(path)
         else:
             assert len(scan_part(path).stamps_ns) == len(frames)
+
+
+def _with_second_camera(src: Path, dst: Path, topic: str, copy_of: str) -> Path:
+    """A copy of ``src`` where every message of ``copy_of`` also goes to ``topic``."""
+    schemas: dict[int, int] = {}
+    channels: dict[int, list[int]] = {}
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        for r in iter_records(src):
+            if isinstance(r, Schema) and r.id not in schemas:
+                schemas[r.id] = w.register_schema(r.name, r.encoding, r.data)
+            elif isinstance(r, Channel) and r.id not in channels:
+                ids = [w.register_channel(r.topic, r.message_encoding, schemas[r.schema_id])]
+                if r.topic == copy_of:
+                    ids.append(w.register_channel(topic, r.message_encoding, schemas[r.schema_id]))
+                channels[r.id] = ids
+            elif isinstance(r, Message):
+                for cid in channels[r.channel_id]:
+                    w.add_message(cid, r.log_time, r.data, r.publish_time, r.sequence)
+        w.finish()
+    return dst
+
+
+def test_several_fitting_topics_ask_for_a_choice(source, tmp_path) -> None:
+    """test that two colour topics are refused naming both and the parameter, and that
+    color_topic then picks one."""
+    _, frames = source
+    one = write_ros2(frames[:6], tmp_path / "one.mcap")
+    two = _with_second_camera(one, tmp_path / "two.mcap", "/camera/infra/image_raw",
+                              "/camera/color/image_raw")  # fmt: skip
+    with pytest.raises(InvalidTour) as e:
+        discover(two)
+    assert e.value.reason == (
+        "several colour topics (/camera/color/image_raw, /camera/infra/image_raw); choose one "
+        "with color_topic=TOPIC"
+    )
+    roles = discover(two, SourceOptions(color_topic="/camera/infra/image_raw"))
+    assert roles.color == "/camera/infra/image_raw"
+    assert len(list(read_frames(two, roles=roles, strict=True))) == 6
