@@ -50,9 +50,16 @@ LINK_TO_OPTICAL = _rt(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0.0]]), (0, 0, 0)
 BASE_TO_LINK = _rt(_rz(0.1), (0.12, -0.03, 1.05))
 
 
-def chain_transforms(c2w: np.ndarray, i: int) -> dict[tuple[str, str], np.ndarray]:
-    """parent <- child transforms whose chain map -> ... -> optical is ``c2w``."""
-    map_odom = _rt(_rz(0.3 + 0.01 * i), (0.5 + 0.02 * i, -0.2, 0.0))  # drifting odometry
+def map_odom_at(t_ns: int) -> np.ndarray:
+    """A drifting odometry frame: turning and moving at constant rates (so that lerp + slerp
+    between any two of its stamps is exact)."""
+    s = t_ns / 1e9
+    return _rt(_rz(0.3 + 0.1 * s), (0.5 + 0.2 * s, -0.2, 0.0))
+
+
+def chain_transforms(c2w: np.ndarray, t_ns: int) -> dict[tuple[str, str], np.ndarray]:
+    """parent <- child transforms at ``t_ns`` whose chain map -> ... -> optical is ``c2w``."""
+    map_odom = map_odom_at(t_ns)
     odom_base = np.linalg.inv(map_odom) @ c2w @ np.linalg.inv(BASE_TO_LINK @ LINK_TO_OPTICAL)
     return {
         ("map", "odom"): map_odom,
@@ -209,7 +216,7 @@ def write_foxglove(
         )
         c2w = f.c2w if edit_pose is None else edit_pose(f.c2w)
         if pose == "chain":
-            links = chain_transforms(c2w, i)
+            links = chain_transforms(c2w, f.stamp_ns)
             for topic, keys in (
                 ("/tf_static", STATIC_LINKS),
                 ("/tf", (("map", "odom"), ("odom", "base_link"))),
@@ -380,13 +387,16 @@ def write_ros2(
     big_endian: bool = False,
     depth_frame: str = OPTICAL,
     k_scale: float = 1.0,
+    odom_between: bool = False,
 ) -> Path:
     """The frames as a ROS 2 bag: /camera/color/image_raw (Image ``color`` or
     CompressedImage png), /camera/depth/image_rect_raw, /camera/color/camera_info; poses
     ``pose``: 'tf' (the chain on /tf and /tf_static), 'pose_stamped' (/camera/pose of the
     optical frame in map) or 'odometry' (/odom map -> base_link, plus the static part);
     ``static=False`` leaves /tf_static out; ``big_endian`` writes depth big-endian;
-    ``depth_frame`` names the depth images' frame; ``k_scale`` multiplies the camera matrix."""
+    ``depth_frame`` names the depth images' frame; ``k_scale`` multiplies the camera matrix;
+    ``odom_between`` publishes map -> odom on its own, 15 ms before and after each frame (not at
+    the frames' stamps: the reader must interpolate it)."""
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
         sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
@@ -466,7 +476,7 @@ def write_ros2(
                 publish_time=t,
             )
             c2w = f.c2w if edit_pose is None else edit_pose(f.c2w)
-            links = chain_transforms(c2w, i)
+            links = chain_transforms(c2w, f.stamp_ns)
             if i == 0 and pose in ("tf", "odometry") and static:
                 w.write_message(
                     "/tf_static",
@@ -479,7 +489,17 @@ def write_ros2(
                     log_time=t,
                     publish_time=t,
                 )
-            if pose == "tf":
+            if pose == "tf" and odom_between:
+                for s_ns in (t - 15_000_000 if t >= 15_000_000 else t, t + 15_000_000):
+                    msg = {"transforms": [_transform(s_ns, "map", "odom", map_odom_at(s_ns),
+                                                     quat_order)]}  # fmt: skip
+                    w.write_message("/tf", sch["tf2_msgs/msg/TFMessage"], msg, log_time=s_ns,
+                                    publish_time=s_ns)  # fmt: skip
+                link = links[("odom", "base_link")]
+                msg = {"transforms": [_transform(t, "odom", "base_link", link, quat_order)]}
+                w.write_message("/tf", sch["tf2_msgs/msg/TFMessage"], msg, log_time=t,
+                                publish_time=t)  # fmt: skip
+            elif pose == "tf":
                 w.write_message(
                     "/tf",
                     sch["tf2_msgs/msg/TFMessage"],

@@ -60,6 +60,7 @@ VARIANTS = {
                                                 pose="pose_stamped")),
     "ros2 rgb8 32FC1 Odometry": ("ros", dict(color="rgb8", depth="32FC1", pose="odometry")),
     "ros2 rgb8 16UC1 big-endian tf chain": ("ros", dict(depth="16UC1", big_endian=True)),
+    "ros2 rgb8 16UC1 tf chain, map->odom between frames": ("ros", dict(odom_between=True)),
 }  # fmt: skip
 
 
