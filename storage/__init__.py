@@ -5,10 +5,12 @@ from storage.exceptions import (
     PartConflict,
     PartOutOfOrder,
     PartTooLarge,
+    SourceConflict,
     StorageError,
     TourNotFound,
 )
 from storage.memories import LRUCache, MemoryInfo, MemoryStore
+from storage.sources import Roles, SourceOptions, Up, discover
 from storage.tours import (
     TOUR_ID_PATTERN,
     PartRecord,
@@ -30,10 +32,15 @@ __all__ = [
     "PartRecord",
     "PartScan",
     "PartTooLarge",
+    "Roles",
+    "SourceConflict",
+    "SourceOptions",
     "StorageError",
     "TourNotFound",
     "TourRecord",
     "TourStatus",
     "TourStore",
+    "Up",
+    "discover",
     "scan_part",
 ]

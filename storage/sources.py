@@ -15,6 +15,7 @@ import json
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+import cv2
 import numpy as np
 from mcap.records import Channel, Message, Schema
 
@@ -198,8 +199,6 @@ class _Channel:
         fmt = str(m.get("format", "")).lower()
         if "compresseddepth" in fmt or "16uc1" in fmt or "32fc1" in fmt:
             return "depth"
-        import cv2
-
         img = cv2.imdecode(np.frombuffer(m.get("data", b""), np.uint8), cv2.IMREAD_UNCHANGED)
         if img is not None and img.ndim == 2 and img.dtype == np.uint16:
             return "depth"
