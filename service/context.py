@@ -35,6 +35,7 @@ from service.schemas import (
     MapPlacement,
     Parsed,
     PartAck,
+    SourceOut,
     TopdownMask,
     TourOut,
     TourPage,
@@ -132,8 +133,16 @@ class ServiceContext:
                 frames_stored=rec.frames, frames_in_memory=rec.frames_in_memory,
                 running=self.memories.busy(rec.id),
             ),
-            last_error=rec.last_error,
+            last_error=rec.last_error, source=self._source_out(rec.id),
         )  # fmt: skip
+
+    def _source_out(self, tour_id: str) -> SourceOut | None:
+        r = self.store.roles(tour_id)
+        if r is None:
+            return None
+        return SourceOut(color_topic=r.color, depth_topic=r.depth, calibration_topic=r.calibration,
+                         pose_topics=[*r.poses, *r.static], camera_frame=r.camera_frame,
+                         up=r.up.value, up_rotation=list(r.up_rotation))  # fmt: skip
 
     def get_tour(self, tour_id: str) -> TourOut:
         return self.tour_out(self.store.get(tour_id))

@@ -56,6 +56,18 @@ class IngestProgress(_Strict):
     running: bool
 
 
+class SourceOut(_Strict):
+    """How the tour's recording is read (resolved by its first part)."""
+
+    color_topic: str
+    depth_topic: str
+    calibration_topic: str
+    pose_topics: list[str] = Field(description="moving, then static (tf_static) pose topics")
+    camera_frame: str | None
+    up: str = Field(description="z, y, -y or auto")
+    up_rotation: list[float] = Field(description="row-major 3x3 world rotation making +z up")
+
+
 class TourOut(_Strict):
     id: str = Field(examples=["3f9c0a1b2c3d4e5f"])
     name: str | None
@@ -67,6 +79,9 @@ class TourOut(_Strict):
     model: str = Field(description="version of the model serving this tour")
     ingest: IngestProgress
     last_error: str | None
+    source: SourceOut | None = Field(
+        default=None, description="how the recording is read; null before the first part"
+    )
 
 
 class TourPage(_Strict):

@@ -67,6 +67,13 @@ def test_reading_options_are_kept_for_later_parts_and_restarts(settings, ros_par
         r = client.post(f"/tours?{query}", content=parts[0].read_bytes(), headers=MCAP)
         assert r.status_code == 201, r.text
         tour_id = r.json()["id"]
+        src = r.json()["source"]
+        assert (src["color_topic"], src["pose_topics"], src["camera_frame"], src["up"]) == (
+            "/camera/color/image_raw",
+            ["/tf", "/tf_static"],
+            OPTICAL,
+            "z",
+        )
         r = client.post(f"/tours/{tour_id}/frames?part=2", content=parts[1].read_bytes(),
                         headers=MCAP)  # fmt: skip
         assert r.status_code == 201, r.text
