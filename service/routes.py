@@ -32,6 +32,7 @@ from service.tum_upload import ZIP_TYPES, import_zip
 from service.uploads import receive_chunk, upload_state
 from storage._durable import temp_path
 from storage.exceptions import InvalidTour
+from storage.sources import SOURCE_PARAMETERS, SourceOptions
 from storage.tours import TOUR_ID_PATTERN
 from storage.tum import TumOptions, parse_camera
 
@@ -76,6 +77,16 @@ def _tum_options(request: Request) -> TumOptions:
         raise InvalidTour(f"TUM import options: {e}") from None
 
 
+def _source_options(request: Request) -> SourceOptions | None:
+    """How to read an MCAP recording, from the query (``color_topic``, ``depth_topic``,
+    ``calibration_topic``, ``pose_topic``, ``camera_frame``, ``up``); None when none is given;
+    422 naming a bad value."""
+    q = request.query_params
+    if not any(k in q for k in SOURCE_PARAMETERS):
+        return None
+    return SourceOptions.from_query(q)
+
+
 def _declared(request: Request, header: str = "content-length") -> int:
     """The size a request announces (0 when it does not), for the storage quota."""
     raw = request.headers.get(header) or "0"
@@ -85,6 +96,22 @@ def _declared(request: Request, header: str = "content-length") -> int:
 Ctx = Annotated[ServiceContext, Depends(get_ctx)]
 TourId = Annotated[str, Path(pattern=TOUR_ID_PATTERN, description="16 hex digits",
                              examples=["3f9c0a1b2c3d4e5f"])]  # fmt: skip
+
+
+_SOURCE_DOC = {
+    "color_topic": "the colour image topic (when several fit; default: found by schema)",
+    "depth_topic": "the depth image topic",
+    "calibration_topic": "the camera calibration topic",
+    "pose_topic": "the moving pose topic (tf_static topics are always added)",
+    "camera_frame": "the camera's optical frame (default: the colour images' frame_id)",
+    "up": "the world's up axis: z (default), y, -y, auto (cameras and floor plane)",
+}
+_SOURCE_PARAMS: list[dict[str, Any]] = [
+    {"name": n, "in": "query", "required": False, "description": _SOURCE_DOC[n],
+     "schema": {"type": "string", "enum": ["z", "y", "-y", "auto"]} if n == "up"
+     else {"type": "string"}}
+    for n in SOURCE_PARAMETERS
+]  # fmt: skip
 
 
 def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
@@ -121,24 +148,26 @@ def health(ctx: Ctx, request: Request) -> Health:
     "/tours", status_code=201, response_model=TourOut, summary="create a tour",
     description="A JSON body (or none) creates an empty tour; an MCAP body "
     "(application/octet-stream, streamed) creates the tour with it as part 1.",
-    openapi_extra={"requestBody": _CREATE_BODY}, responses=_errors(400, 403, 409, 413, 415, 422),
+    openapi_extra={"requestBody": _CREATE_BODY, "parameters": _SOURCE_PARAMS},
+    responses=_errors(400, 403, 409, 413, 415, 422),
 )  # fmt: skip
 async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut:
     s = ctx.settings
     kind = media_type(request)
     if kind in MCAP_TYPES:
+        opts = _source_options(request)
         ctx.check_bytes(_tenant(request), _declared(request))
         rec = await run_in_threadpool(ctx.create_tour, _tenant(request), None)
         try:
             tmp = ctx.store.incoming_path(rec.id)
             await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
-            ack = await run_in_threadpool(ctx.append_part, rec.id, 1, tmp)
+            ack = await run_in_threadpool(ctx.append_part, rec.id, 1, tmp, opts)
         except BaseException:
             await run_in_threadpool(ctx.delete_tour, rec.id)  # nothing stored half
             raise
         out = ack.tour
     elif kind in ZIP_TYPES:  # a zipped TUM RGB-D sequence, imported to part 1
-        opts = _tum_options(request)
+        tum_opts = _tum_options(request)
         ctx.check_bytes(_tenant(request), _declared(request))
         rec = await run_in_threadpool(ctx.create_tour, _tenant(request), None)
         try:
@@ -146,7 +175,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
             part = ctx.store.incoming_path(rec.id)
             try:
-                summary = await run_in_threadpool(import_zip, tmp, part, opts,
+                summary = await run_in_threadpool(import_zip, tmp, part, tum_opts,
                                                   4 * s.max_part_bytes)  # fmt: skip
             finally:
                 tmp.unlink(missing_ok=True)
@@ -157,6 +186,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
         out = ack.tour
         response.headers["X-Emqa-Import"] = json.dumps(dataclasses.asdict(summary))
     elif kind in ("application/json", ""):
+        opts = _source_options(request)
         raw = await receive_bytes(request, s.max_json_bytes, s.body_idle_timeout_s)
         try:
             body = TourCreate.model_validate_json(raw) if raw.strip() else TourCreate()
@@ -164,7 +194,9 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
             from fastapi.exceptions import RequestValidationError
 
             raise RequestValidationError(e.errors(include_url=False)) from None
-        out = ctx.tour_out(await run_in_threadpool(ctx.create_tour, _tenant(request), body.name))
+        out = ctx.tour_out(
+            await run_in_threadpool(ctx.create_tour, _tenant(request), body.name, opts)
+        )
     else:
         raise UnsupportedMediaType(kind, ("application/json", *MCAP_TYPES, *ZIP_TYPES))
     response.headers["Location"] = f"/tours/{out.id}"
@@ -177,7 +209,7 @@ async def create_tour(ctx: Ctx, request: Request, response: Response) -> TourOut
     description="Parts are numbered from 1. The part is durable when answered (201). Sending "
     "a stored part again with the same bytes changes nothing (200); a gap or other bytes "
     "under a stored number is refused (409).",
-    openapi_extra={"requestBody": _MCAP_BODY},
+    openapi_extra={"requestBody": _MCAP_BODY, "parameters": _SOURCE_PARAMS},
     responses={200: {"model": PartAck, "description": "already stored"},
                **_errors(404, 408, 409, 413, 415, 422)},
 )  # fmt: skip
@@ -187,13 +219,14 @@ async def append_part(
                                examples=["1"])],
 ) -> PartAck:  # fmt: skip
     require_mcap(request)
+    opts = _source_options(request)
     n = int(part)
     s = ctx.settings
     await run_in_threadpool(ctx.store.check_next, tour_id, n)  # 404 / 409 before the body
     ctx.check_bytes(_tenant(request), _declared(request))
     tmp = ctx.store.incoming_path(tour_id)
     await receive_to_file(request, tmp, s.max_part_bytes, s.body_idle_timeout_s)
-    ack = await run_in_threadpool(ctx.append_part, tour_id, n, tmp)
+    ack = await run_in_threadpool(ctx.append_part, tour_id, n, tmp, opts)
     if not ack.created:
         response.status_code = 200
     return ack
@@ -306,7 +339,7 @@ def get_upload(ctx: Ctx, tour_id: TourId, part: Part) -> UploadStatus:
     openapi_extra={"requestBody": _MCAP_BODY, "parameters": [
         {"name": h, "in": "header", "required": True,
          "schema": {"type": "integer", "minimum": 1 if h == "Upload-Length" else 0}}
-        for h in ("Upload-Length", "Upload-Offset")]},
+        for h in ("Upload-Length", "Upload-Offset")] + _SOURCE_PARAMS},
     responses={201: {"model": UploadStatus, "description": "the part is complete and stored"},
                **_errors(400, 404, 408, 409, 413, 415, 422)},
 )  # fmt: skip
@@ -316,6 +349,7 @@ async def patch_upload(
     kind = media_type(request)
     if kind not in (*MCAP_TYPES, "application/offset+octet-stream"):
         raise UnsupportedMediaType(kind, (*MCAP_TYPES, "application/offset+octet-stream"))
+    opts = _source_options(request)
     await run_in_threadpool(ctx.store.check_next, tour_id, part)
     if request.headers.get("upload-offset") == "0":
         ctx.check_bytes(_tenant(request), _declared(request, "upload-length"))
@@ -326,7 +360,7 @@ async def patch_upload(
         response.headers["Upload-Offset"] = str(st.offset)
         if st.offset < (st.length or 0) or st.path is None:
             return UploadStatus(part=part, offset=st.offset, length=st.length, complete=False)
-        ack = await run_in_threadpool(ctx.append_part, tour_id, part, st.path)
+        ack = await run_in_threadpool(ctx.append_part, tour_id, part, st.path, opts)
     response.status_code = 201
     return UploadStatus(part=part, offset=st.offset, length=st.length, complete=True, ack=ack)
 
