@@ -507,8 +507,9 @@ def evaluate(
 def calibrate(
     tours: Sequence[str | Path],
     weights: str | Path,
-    thresholds: Sequence[float] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
-    methods: Sequence[str] = ("Ours+temporal", "Ours", "LangOnly"),
+    thresholds: Sequence[float] = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
+    methods: Sequence[str] = ("Ours+temporal", "Ours", "LangOnly", "EgoBuffer-Avg",
+                              "EgoBuffer-GRU", "EgoBuffer-Attn"),  # fmt: skip
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Answer thresholds chosen on whole (val) tours: the mean top-down IoU of each method at
