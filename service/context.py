@@ -41,6 +41,8 @@ from service.schemas import (
 )
 from service.settings import Settings
 from storage._durable import commit, temp_path
+from storage._faults import crash_point
+from storage.recovery import recover
 from storage.tours import TourRecord, TourStore, scan_part
 
 __all__ = ["ServiceContext"]
@@ -104,6 +106,9 @@ class ServiceContext:
         else:
             log.info("%d tenants with API keys from %s", len(self.keys.tenants),
                      self.settings.keys_file)  # fmt: skip
+        report = recover(self.store, verify=self.settings.verify_parts_on_start)
+        log.info("start-up check: %d parts checked, %d leftovers removed, %d tours damaged",
+                 report.parts_checked, len(report.removed), len(report.damaged))  # fmt: skip
         self.memories.start()
 
     def close(self) -> None:
@@ -126,7 +131,7 @@ class ServiceContext:
                 frames_stored=rec.frames, frames_in_memory=rec.frames_in_memory,
                 running=self.memories.busy(rec.id),
             ),
-            last_error=rec.last_error,
+            last_error=rec.damaged or rec.last_error,
         )  # fmt: skip
 
     def get_tour(self, tour_id: str) -> TourOut:
@@ -143,6 +148,7 @@ class ServiceContext:
 
     def append_part(self, tour_id: str, part: int, tmp: Path) -> PartAck:
         """Validate the received file ``tmp`` and store it as part ``part`` (consumes tmp)."""
+        crash_point("part:received")
         try:
             s = self.settings
             have = self.store.get(tour_id).frames

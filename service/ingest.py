@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from models.memory import SceneMemory
 from service.engine import MemoryEngine
+from storage._faults import crash_point
 from storage.conventions import MapGeometry
 from storage.exceptions import TourNotFound
 from storage.memories import LRUCache, MemoryStore
@@ -125,6 +126,7 @@ class MemoryManager:
                         frames=snap.frames, extra={"geom": _geom_dict(state.geom)},
                     )  # fmt: skip
                     self.cache.put(tour_id, snap, self.engine.nbytes(state))
+                crash_point("memory:saved")
                 self.store.set_memory_progress(tour_id, snap.parts, snap.frames)
                 log.info("tour %s: part %d ingested, %d frames in %.2f s", tour_id, p.part, n,
                          time.perf_counter() - t0)  # fmt: skip

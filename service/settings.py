@@ -46,3 +46,5 @@ class Settings(BaseModel):
     max_pending_asks: int = Field(default=64, ge=1)  # more waiting questions answer 503
     max_frames_per_tour: int = Field(default=100_000, ge=1)
     max_image_pixels: int = Field(default=1920 * 1080, ge=1)
+    verify_parts_on_start: bool = True  # SHA-256 of every stored part at start (~1 GB/s)
+    header_timeout_s: float = Field(default=10.0, gt=0)  # request line + headers (slowloris)

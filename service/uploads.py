@@ -21,6 +21,7 @@ from starlette.requests import Request
 from service._upload import body_chunks
 from service.errors import BadHeader, UploadConflict
 from storage._durable import fsync_dir
+from storage._faults import crash_point
 from storage.exceptions import PartTooLarge
 
 __all__ = ["UploadState", "receive_chunk", "upload_state"]
@@ -95,6 +96,8 @@ async def receive_chunk(
                     )
                 f.write(chunk)
                 n += len(chunk)
+                f.flush()
+                crash_point("upload:chunk-written")
         finally:  # what arrived is kept: the offset says how far it got
             f.flush()
             os.fsync(f.fileno())

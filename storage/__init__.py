@@ -9,6 +9,7 @@ from storage.exceptions import (
     TourNotFound,
 )
 from storage.memories import LRUCache, MemoryInfo, MemoryStore
+from storage.recovery import RecoveryReport, recover
 from storage.tours import (
     TOUR_ID_PATTERN,
     PartRecord,
@@ -30,10 +31,12 @@ __all__ = [
     "PartRecord",
     "PartScan",
     "PartTooLarge",
+    "RecoveryReport",
     "StorageError",
     "TourNotFound",
     "TourRecord",
     "TourStatus",
     "TourStore",
+    "recover",
     "scan_part",
 ]

@@ -10,6 +10,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+from storage._faults import crash_point
+
 __all__ = ["commit", "fsync_dir", "temp_path", "write_bytes", "writing"]
 
 
@@ -27,27 +29,31 @@ def temp_path(target: Path) -> Path:
     return target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
 
 
-def commit(tmp: Path, target: Path) -> None:
-    """fsync ``tmp``, rename it to ``target`` and fsync the directory."""
+def commit(tmp: Path, target: Path, step: str = "file") -> None:
+    """fsync ``tmp``, rename it to ``target`` and fsync the directory. ``step`` names the
+    kind of file for the reliability suite's crash points (``storage._faults``)."""
+    crash_point(f"{step}:written")
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
+    crash_point(f"{step}:fsynced")
     os.replace(tmp, target)
+    crash_point(f"{step}:renamed")
     fsync_dir(target.parent)
 
 
 @contextlib.contextmanager
-def writing(target: Path) -> Iterator[BinaryIO]:
+def writing(target: Path, step: str = "file") -> Iterator[BinaryIO]:
     """Write ``target`` through a temporary file committed on success, removed on error."""
     tmp = temp_path(target)
     try:
         with open(tmp, "wb") as f:
             yield f
-        commit(tmp, target)
+        commit(tmp, target, step)
     finally:
         tmp.unlink(missing_ok=True)
 
 
-def write_bytes(target: Path, data: bytes) -> None:
+def write_bytes(target: Path, data: bytes, step: str = "file") -> None:
     """Durably replace ``target`` with ``data``."""
-    with writing(target) as f:
+    with writing(target, step) as f:
         f.write(data)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Generic, TypeVar
 
 from storage._durable import commit, fsync_dir, temp_path, write_bytes
+from storage._faults import crash_point
 from storage.tours import sha256_file
 
 __all__ = ["LRUCache", "MemoryInfo", "MemoryStore"]
@@ -64,16 +65,23 @@ class MemoryStore:
             sha = sha256_file(tmp)
             target = d / f"memory-{sha[:16]}.safetensors"
             size = tmp.stat().st_size
-            commit(tmp, target)
+            commit(tmp, target, "memory")
         finally:
             tmp.unlink(missing_ok=True)
         info = MemoryInfo(target.name, sha, size, model_version, parts, frames, extra or {})
-        write_bytes(d / INFO_FILE, json.dumps(asdict(info)).encode())
+        write_bytes(d / INFO_FILE, json.dumps(asdict(info)).encode(), "memory-info")
         for old in d.glob("memory-*.safetensors"):
             if old.name != target.name:
                 old.unlink(missing_ok=True)
         fsync_dir(d)
         return info
+
+    def stale_files(self, tour_id: str) -> list[Path]:
+        """Memory files that ``memory.json`` does not name (a save that crashed part-way)."""
+        info = self.info(tour_id)
+        d = self.tours_dir / tour_id
+        return [p for p in sorted(d.glob("memory-*.safetensors"))
+                if info is None or p.name != info.file]  # fmt: skip
 
     def info(self, tour_id: str) -> MemoryInfo | None:
         try:

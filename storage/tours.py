@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from storage._durable import commit, fsync_dir
+from storage._faults import crash_point
 from storage.exceptions import InvalidTour, PartConflict, PartOutOfOrder, TourNotFound
 from storage.tourfile import TourFrame, read_frames
 
@@ -57,7 +58,8 @@ CREATE TABLE IF NOT EXISTS tours (
     parts_in_memory INTEGER NOT NULL DEFAULT 0,
     frames_in_memory INTEGER NOT NULL DEFAULT 0,
     last_error TEXT,
-    tenant TEXT NOT NULL DEFAULT 'local'
+    tenant TEXT NOT NULL DEFAULT 'local',
+    damaged TEXT
 );
 CREATE TABLE IF NOT EXISTS parts (
     tour_id TEXT NOT NULL REFERENCES tours(id) ON DELETE CASCADE,
@@ -91,6 +93,7 @@ class TourStatus(StrEnum):
     INGESTING = "ingesting"  # parts stored that the memory does not hold yet
     READY = "ready"  # the memory holds every stored part
     FAILED = "failed"  # ingesting a stored part failed (see last_error)
+    DAMAGED = "damaged"  # a stored part is missing or changed on disk (found at start-up)
 
 
 LOCAL_TENANT = "local"  # the embedded single-user mode's tenant
@@ -108,9 +111,12 @@ class TourRecord:
     frames_in_memory: int
     last_error: str | None
     tenant: str = LOCAL_TENANT
+    damaged: str | None = None  # why, when start-up found a stored part missing or changed
 
     @property
     def status(self) -> TourStatus:
+        if self.damaged:
+            return TourStatus.DAMAGED
         if self.parts == 0:
             return TourStatus.EMPTY
         if self.parts_in_memory >= self.parts:
@@ -176,7 +182,7 @@ def _record(row: sqlite3.Row) -> TourRecord:
     return TourRecord(
         row["id"], row["name"], row["created_ns"], row["parts"], row["frames"],
         row["last_stamp_ns"], row["parts_in_memory"], row["frames_in_memory"], row["last_error"],
-        row["tenant"],
+        row["tenant"], row["damaged"],
     )  # fmt: skip
 
 
@@ -206,10 +212,13 @@ class TourStore:
         for c in ("x", "y", "z"):  # an index made before camera positions were kept
             if c not in cols:
                 self._db.execute(f"ALTER TABLE frames ADD COLUMN {c} REAL")
-        if "tenant" not in {r["name"] for r in self._db.execute("PRAGMA table_info(tours)")}:
+        tour_cols = {r["name"] for r in self._db.execute("PRAGMA table_info(tours)")}
+        if "tenant" not in tour_cols:  # an index made before tenants
             self._db.execute(
                 f"ALTER TABLE tours ADD COLUMN tenant TEXT NOT NULL DEFAULT '{LOCAL_TENANT}'"
             )
+        if "damaged" not in tour_cols:  # an index made before start-up checks
+            self._db.execute("ALTER TABLE tours ADD COLUMN damaged TEXT")
         self._lock = threading.RLock()
         self._append_locks: dict[str, threading.Lock] = {}
 
@@ -287,8 +296,16 @@ class TourStore:
 
     def ids_behind(self) -> list[str]:
         """Tours whose memory lacks stored parts and has no error (to ingest on start)."""
-        rows = self._query("SELECT id FROM tours WHERE parts_in_memory < parts ORDER BY created_ns")
+        rows = self._query("SELECT id FROM tours WHERE parts_in_memory < parts "
+                           "AND damaged IS NULL ORDER BY created_ns")  # fmt: skip
         return [r["id"] for r in rows]
+
+    def all_ids(self) -> list[str]:
+        return [r["id"] for r in self._query("SELECT id FROM tours ORDER BY created_ns")]
+
+    def set_damaged(self, tour_id: str, reason: str | None) -> None:
+        with self._tx() as db:
+            db.execute("UPDATE tours SET damaged = ? WHERE id = ?", (reason, tour_id))
 
     def delete(self, tour_id: str) -> None:
         d = self.tour_dir(tour_id)
@@ -347,7 +364,8 @@ class TourStore:
                         f"its first frame is at {scan.stamps_ns[0]} ns, not after the tour's "
                         f"last frame at {rec.last_stamp_ns} ns",
                     )  # fmt: skip
-                commit(tmp, self.part_path(tour_id, part))
+                commit(tmp, self.part_path(tour_id, part), "part")
+                crash_point("part:dir-fsynced")
                 new = PartRecord(tour_id, part, sha, size, len(scan.stamps_ns), rec.frames,
                                  scan.stamps_ns[0], scan.stamps_ns[-1])  # fmt: skip
                 with self._tx() as db:
@@ -368,6 +386,7 @@ class TourStore:
                         "WHERE id = ?",
                         (part, new.frames, new.last_stamp_ns, tour_id),
                     )
+                crash_point("part:indexed")
                 return new, True
         finally:
             tmp.unlink(missing_ok=True)
