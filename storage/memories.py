@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Generic, TypeVar
 
 from storage._durable import commit, fsync_dir, temp_path, write_bytes
-from storage._faults import crash_point
 from storage.tours import sha256_file
 
 __all__ = ["LRUCache", "MemoryInfo", "MemoryStore"]

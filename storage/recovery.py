@@ -62,9 +62,9 @@ def recover(store: TourStore, verify: bool = True) -> RecoveryReport:
     root = store.root
     known = set(store.all_ids())
     for p in sorted(store.tours_dir.iterdir()):
-        if p.name.startswith("."):  # .deleted-* folders, temporaries
-            _remove(p, root, report)
-        elif p.is_dir() and _ID.match(p.name) and p.name not in known:
+        half_deleted = p.name.startswith(".")  # .deleted-* folders (and temporaries)
+        unknown = p.is_dir() and _ID.match(p.name) is not None and p.name not in known
+        if half_deleted or unknown:
             _remove(p, root, report)
     memories = MemoryStore(store.tours_dir)
     for tour_id in sorted(known):
