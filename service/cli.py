@@ -200,6 +200,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from service._http import header_timeout_protocol
     from service.app import create_app
     from service.settings import DEFAULT_WEIGHTS_DIR, ModelPreset, Settings
 
@@ -210,9 +211,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         answer_threshold=args.answer_threshold,
         max_part_bytes=args.max_part_mb << 20,
         keys_file=Path(args.keys_file) if args.keys_file else None,
+        header_timeout_s=args.header_timeout_s,
     )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    uvicorn.run(
+        create_app(settings), host=args.host, port=args.port, log_level="info",
+        http=header_timeout_protocol(settings.header_timeout_s),
+    )  # fmt: skip
     return 0
 
 
@@ -335,6 +340,10 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="API keys of the tenants (emqa keys add); none: single-user mode",
     )
+    serve.add_argument(
+        "--header-timeout-s", type=float, default=10.0,
+        help="close connections whose request headers take longer (slow clients)",
+    )  # fmt: skip
     serve.set_defaults(func=_cmd_serve)
 
     imp = sub.add_parser("import", help="real recordings to tours").add_subparsers(
