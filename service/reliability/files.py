@@ -27,7 +27,7 @@ from service._local_server import repo_env
 from storage._mcapstream import iter_records
 from storage.exceptions import InvalidTour
 
-__all__ = ["bombs", "bit_flips", "run_files", "truncations"]
+__all__ = ["bit_flips", "bombs", "run_files", "truncations"]
 
 MAGIC_LEN = 8
 GIB = 1 << 30
