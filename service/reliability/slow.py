@@ -117,8 +117,8 @@ def run_slow(
         threads = [threading.Thread(target=_slow_client,
                                     args=(server.port, timeout_s / 10, 6 * timeout_s, r))
                    for r in results[:-1]]  # fmt: skip
-        threads.append(threading.Thread(target=_silent_client,
-                                        args=(server.port, 6 * timeout_s, results[-1])))  # fmt: skip
+        silent = (server.port, 6 * timeout_s, results[-1])
+        threads.append(threading.Thread(target=_silent_client, args=silent))
         for t in threads:
             t.start()
         time.sleep(timeout_s / 2)
