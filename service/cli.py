@@ -221,6 +221,22 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reliability(args: argparse.Namespace) -> int:
+    from service.reliability import PARTS, run_suite
+
+    def say(msg: str) -> None:
+        sys.stderr.write(f"reliability: {msg}\n")
+        sys.stderr.flush()
+
+    parts = tuple(args.parts) if args.parts else PARTS
+    result = run_suite(args.quick, parts, say, Path(args.work) if args.work else None)
+    text = json.dumps(result, indent=1, default=str)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
 def _cmd_import_tum(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
@@ -481,6 +497,14 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--cache", default=None, help="keep / reuse the tours here")
     cal.add_argument("--write", action="store_true", help="store the best with the weights")
     cal.set_defaults(func=_cmd_calibrate)
+
+    rp = sub.add_parser("reliability", help="the reliability suite (docs/reliability.md)")
+    rp.add_argument("--quick", action="store_true", help="CI sizes (about a minute)")
+    rp.add_argument("--json", default=None, help="also write the figures here")
+    rp.add_argument("--parts", nargs="+", choices=("crash", "files", "api", "load", "slow"),
+                    help="only these parts (default: all)")  # fmt: skip
+    rp.add_argument("--work", default=None, help="keep data and server logs here")
+    rp.set_defaults(func=_cmd_reliability)
 
     bp = sub.add_parser("bench", help="ingest and ask speed, memory size (and: bench sim)")
     bp.add_argument("--quick", action="store_true", help="a small run, about a minute")
