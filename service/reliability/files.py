@@ -51,6 +51,16 @@ def _messages(data: bytes, **kw) -> list[tuple[int, int, bytes]]:
 def truncations(data: bytes, random_cuts: int, seed: int = 0) -> dict:
     """Cut at every record boundary and at random offsets; compare what reads back with the
     messages of the chunks that end before the cut."""
+    quiet = logging.getLogger("storage._mcapstream")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # one warning a cut otherwise
+    try:
+        return _truncations(data, random_cuts, seed)
+    finally:
+        quiet.setLevel(level)
+
+
+def _truncations(data: bytes, random_cuts: int, seed: int) -> dict:
     recs = _records(data)
     full = _messages(data)
     per_chunk = []  # (end offset, messages so far)
@@ -64,8 +74,6 @@ def truncations(data: bytes, random_cuts: int, seed: int = 0) -> dict:
                   | {rng.randrange(1, len(data)) for _ in range(random_cuts)})  # fmt: skip
     wrong = 0
     recovered = expected_total = 0
-    quiet = logging.getLogger("storage._mcapstream")
-    level, quiet.level = quiet.level, logging.ERROR  # one warning a cut otherwise
     for cut in cuts:
         expected = max([n for end, n in per_chunk if end <= cut], default=0)
         try:
@@ -75,7 +83,6 @@ def truncations(data: bytes, random_cuts: int, seed: int = 0) -> dict:
         wrong += got != full[: len(got)] or len(got) != expected
         recovered += len(got)
         expected_total += expected
-    quiet.setLevel(level)
     return {"cases": len(cuts), "boundaries": len(recs) + 1, "random_offsets": random_cuts,
             "chunks": len(per_chunk), "messages": len(full),
             "recovered_messages": recovered, "messages_in_complete_chunks": expected_total,
