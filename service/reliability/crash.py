@@ -194,7 +194,9 @@ def run_point(work: Path, parts: Parts, point: KillPoint, ref_sha: str, n: int =
         server.wait_up()
         with httpx.Client(base_url=server.url, timeout=60) as c:
             tour = c.get(f"/tours/{tid}").json()
-            left = _leftovers(data)
+            if tour["frames"]:  # the catch-up of stored parts: its own temporaries are live
+                _wait_ready(c, tid, tour["frames"], 120)
+            left = _leftovers(data)  # what recovery left of the crash
             lost = 0
             for ack in acked:
                 k = ack["part"]

@@ -10,7 +10,6 @@ import io
 import json
 import logging
 import random
-import resource
 import struct
 import subprocess
 import sys
@@ -179,12 +178,21 @@ def bomb_files(part: bytes, out_dir: Path) -> dict[str, Path]:
     return paths
 
 
+def _status_kib(field: str) -> int:
+    """A field of /proc/self/status in KiB. VmHWM is this process image's peak RSS (reset by
+    exec, unlike getrusage's ru_maxrss, which keeps the forking parent's peak)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no {field} in /proc/self/status")
+
+
 def measure(path: Path, stock: bool = False) -> dict:
     """Read ``path`` (ours, or mcap's own StreamReader with ``stock``) and report the outcome
     and the peak memory growth. Run in a fresh process (``_measure_in_subprocess``)."""
     from mcap.stream_reader import StreamReader
 
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = _status_kib("VmHWM")
     tracemalloc.start()
     outcome, error = "read", None
     try:
@@ -198,7 +206,7 @@ def measure(path: Path, stock: bool = False) -> dict:
     except Exception as e:  # what happened is the figure
         outcome, error = "refused", f"{type(e).__name__}: {str(e)[:200]}"
     _, peak = tracemalloc.get_traced_memory()
-    top = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    top = _status_kib("VmHWM")
     return {"outcome": outcome, "error": error, "peak_rss_mib": round(top / 1024, 1),
             "peak_rss_growth_mib": round((top - base) / 1024, 1),
             "tracemalloc_peak_mib": round(peak / 2**20, 1)}  # fmt: skip
@@ -214,12 +222,12 @@ def _measure_in_subprocess(path: Path, stock: bool = False) -> dict:
 
 
 def bombs(part: bytes, out_dir: Path, stock_contrast: bool) -> dict:
-    """Each bomb read in a fresh process; with ``stock_contrast`` the lying zstd one also with
-    mcap's own reader."""
+    """Each bomb read in a fresh process; with ``stock_contrast`` the honest 1 GiB one also
+    with mcap's own reader (which has no limit)."""
     rows = {}
     for name, path in bomb_files(part, out_dir).items():
         row = {"file_bytes": path.stat().st_size, **_measure_in_subprocess(path)}
-        if stock_contrast and "without size" in name:
+        if stock_contrast and "honestly" in name:  # mcap's reader inflates it
             row["stock_reader"] = _measure_in_subprocess(path, stock=True)
         rows[name] = row
     return rows
