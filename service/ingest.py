@@ -112,6 +112,9 @@ class MemoryManager:
         part = 0
         try:
             snap = self.snapshot(tour_id, rebuild=False)
+            rec = self.store.get(tour_id)
+            if snap.parts > rec.parts_in_memory:  # a crash after the save, before the record
+                self.store.set_memory_progress(tour_id, snap.parts, snap.frames)
             for p in self.store.parts(tour_id)[snap.parts :]:
                 part = p.part
                 t0 = time.perf_counter()
