@@ -212,6 +212,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         max_part_bytes=args.max_part_mb << 20,
         keys_file=Path(args.keys_file) if args.keys_file else None,
         header_timeout_s=args.header_timeout_s,
+        max_pending_asks=args.max_pending_asks,
     )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
     uvicorn.run(
@@ -359,6 +360,10 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--header-timeout-s", type=float, default=10.0,
         help="close connections whose request headers take longer (slow clients)",
+    )  # fmt: skip
+    serve.add_argument(
+        "--max-pending-asks", type=int, default=64,
+        help="questions waiting for the model at most; more answer 503 with Retry-After",
     )  # fmt: skip
     serve.set_defaults(func=_cmd_serve)
 

@@ -74,6 +74,8 @@ def _run_part(part: str, quick: bool, w: Path, small, say: Callable[[str], None]
         out = {"mixed": run_load(w, ask_tour, uploads, 32, 5 if quick else 30)}
         if not quick:
             out["asks_only"] = run_load(w, ask_tour, uploads, 32, 30, ask_share=1.0)
+            # a bound sized for the p99 target: about 1 s of the measured ask throughput
+            out["mixed_bound_8"] = run_load(w, ask_tour, uploads, 32, 30, max_pending_asks=8)
         return out
     if part == "slow":
         from service.reliability.slow import run_slow

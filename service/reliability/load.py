@@ -104,10 +104,12 @@ def _wait_ready(c: httpx.Client, tid: str, timeout_s: float) -> None:
 
 
 def run_load(work: Path, ask_tour: Path, parts: Parts, clients: int, duration_s: float,
-             ask_share: float = 0.8) -> dict:  # fmt: skip
+             ask_share: float = 0.8, max_pending_asks: int = 64) -> dict:  # fmt: skip
+    """The load (see the module docstring); ``max_pending_asks``: the server's ask bound."""
     if not (DEFAULT_WEIGHTS_DIR / "pipeline.json").is_file():
         raise RuntimeError(f"no shipped weights in {DEFAULT_WEIGHTS_DIR}")
-    args = ["--data-dir", str(work / "load-data")]
+    data = work / f"load-data-{ask_share}-{max_pending_asks}"
+    args = ["--data-dir", str(data), "--max-pending-asks", str(max_pending_asks)]
     server = Server(args, work / "load.log", env=repo_env())
     try:
         server.wait_up()
@@ -133,7 +135,8 @@ def run_load(work: Path, ask_tour: Path, parts: Parts, clients: int, duration_s:
         server.stop()
     return {
         "clients": clients, "duration_s": duration_s, "wall_s": round(wall, 1),
-        "ask_share": ask_share, "ask_tour_frames": tour["frames"],
+        "ask_share": ask_share, "max_pending_asks": max_pending_asks,
+        "ask_tour_frames": tour["frames"],
         "ask_map_cells": [tour["map"]["rows"], tour["map"]["cols"]] if tour["map"] else None,
         "ask_tour_ingest_s": round(ingest_s, 1), "upload_part_frames": parts.frames[0],
         "ask": _pct(tally.latency["ask"]), "upload": _pct(tally.latency["upload"]),

@@ -31,6 +31,20 @@ def _read_all(sock: socket.socket, timeout_s: float) -> bytes:
     return out
 
 
+def _read_response(sock: socket.socket) -> bytes:
+    """One whole response with a content-length (headers and body may come in pieces)."""
+    sock.settimeout(5)
+    data = b""
+    while b"\r\n\r\n" not in data:
+        data += sock.recv(65536)
+    head, _, body = data.partition(b"\r\n\r\n")
+    length = next(int(line.split(b":")[1]) for line in head.split(b"\r\n")
+                  if line.lower().startswith(b"content-length:"))  # fmt: skip
+    while len(body) < length:
+        body += sock.recv(65536)
+    return head + b"\r\n\r\n" + body
+
+
 def _slow_client(port: int, interval_s: float, limit_s: float, result: dict) -> None:
     """Send REQUEST a byte every ``interval_s`` until the server closes (or ``limit_s``)."""
     t0 = time.monotonic()
@@ -71,16 +85,21 @@ def _pieces_then_keepalive(port: int, timeout_s: float) -> dict:
         s.send(REQUEST[:20])
         time.sleep(min(0.2, timeout_s / 4))
         s.send(REQUEST[20:])
-        s.settimeout(5)
-        first = s.recv(65536)
+        first = _read_response(s)
         t0 = time.monotonic()
-        for b in REQUEST[:10]:  # the second request, a byte every timeout/4
+        second = b""
+        s.settimeout(timeout_s / 4)
+        for b in REQUEST[:12]:  # the second request, a byte every timeout/4
             try:
                 s.send(bytes([b]))
+                second = s.recv(65536)  # read what comes before sending more (an RST after
+                if second:  # the close would discard it)
+                    second += _read_all(s, 0.5)
+                    break
+            except TimeoutError:
+                continue
             except (BrokenPipeError, ConnectionResetError):
                 break
-            time.sleep(timeout_s / 4)
-        second = _read_all(s, timeout_s)
         return {"pieces_served": first.startswith(b"HTTP/1.1 200"),
                 "keepalive_slow_second_request_408": second.startswith(b"HTTP/1.1 408"),
                 "second_cut_after_s": round(time.monotonic() - t0, 2)}  # fmt: skip
