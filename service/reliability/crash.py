@@ -56,8 +56,8 @@ def kill_points(n_parts: int, quick: bool, random_kills: int, ref_s: float,
 
     rng = random.Random(seed)
     if quick:
-        chosen = [("part:fsynced", 2), ("part:indexed", 2), ("upload:chunk-written", 2),
-                  ("memory:saved", 3)]  # fmt: skip
+        # (each part:* step also crashes a subprocess in tests/storage/test_recovery.py)
+        chosen = [("part:indexed", 2), ("upload:chunk-written", 2), ("memory:saved", 3)]
     else:
         chosen = [(s, k) for s in STEPS for k in range(1, n_parts + 1) if k <= 3]
     points = [KillPoint(s, k, _STEP_MODES.get(s, "patch" if i % 3 == 2 else "post"))

@@ -29,17 +29,18 @@ def test_crash_points_fire_only_when_the_environment_names_them(monkeypatch):
 
 
 def test_kill_9_during_ingest_loses_no_acknowledged_frame(tmp_path, parts):
-    """test that after a SIGKILL at write steps (part fsync, index commit, an upload chunk, the
-    memory's switch) and at a random time, every acknowledged part is there byte for byte, no
-    temporary file is left and resuming gives the memory of an uninterrupted ingest."""
+    """test that after a SIGKILL at write steps (after the index commit, mid upload chunk,
+    after the last memory's save) and at a random time, every acknowledged part is there byte
+    for byte, no temporary file is left and resuming gives the memory of an uninterrupted
+    ingest."""
     from service.reliability.crash import run_crash
 
     r = run_crash(tmp_path, parts, quick=True, random_kills=1, say=lambda m: None)
     rows = r["results"]
-    assert r["kill_points"] == len(rows) == 5
+    assert r["kill_points"] == len(rows) == 4
     assert all(row["killed"] for row in rows), rows
     assert r["lost_frames"] == 0 and r["leftover_temporaries"] == 0, rows
-    assert r["memories_equal"] == 5, rows
+    assert r["memories_equal"] == 4, rows
     assert r["acknowledged_frames"] > 0
     assert all(row["resumed_frames"] == sum(parts.frames) for row in rows)
 
