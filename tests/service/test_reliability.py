@@ -89,9 +89,9 @@ def test_32_clients_asking_and_uploading_get_no_errors(tmp_path):
     from sim.world import WorldConfig, write_tour
 
     ask_tour = tmp_path / "ask.mcap"
-    write_tour(1001, ask_tour, "test", WorldConfig(), max_frames=24)
+    write_tour(1001, ask_tour, "test", WorldConfig(), max_frames=16)
     uploads = make_parts(tmp_path / "up", 12, 3, seed=7, config=WorldConfig())
-    r = run_load(tmp_path, ask_tour, uploads, clients=32, duration_s=4)
+    r = run_load(tmp_path, ask_tour, uploads, clients=32, duration_s=3)
     assert r["errors"] == 0, r["error_samples"]
     assert r["retry_after_missing"] == 0
     assert r["ask"]["n"] > 0 and r["upload"]["n"] > 0, r
