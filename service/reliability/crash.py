@@ -14,6 +14,7 @@ import hashlib
 import json
 import random
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -184,8 +185,9 @@ def run_point(work: Path, parts: Parts, point: KillPoint, ref_sha: str, n: int =
             except _Died:
                 pass
     finally:
-        status = server.proc.wait(60) if point.step or server.proc.poll() is not None else None
-        if status is None:
+        try:  # dead already, or dying at its step; a step never reached: stopped, not killed
+            status = server.proc.wait(60 if point.step else 1)
+        except subprocess.TimeoutExpired:
             status = server.stop()
     killed = status == -signal.SIGKILL
     # restart without the crash point
