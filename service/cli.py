@@ -299,7 +299,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        ctx.start()
+        ctx.start(recover_folder=False)  # a server may be running on the same folder
         ctx.complete_snapshot(args.tour)
         for q in args.question or []:
             parse_question(q)

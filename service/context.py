@@ -99,16 +99,21 @@ class ServiceContext:
         """One writer at a time per resumable upload (the event loop's thread only)."""
         return self._upload_locks.setdefault((tour_id, part), asyncio.Lock())
 
-    def start(self) -> None:
+    def start(self, recover_folder: bool = True) -> None:
+        """Log the mode, bring the data folder back in order after a crash (the serving process
+        only: ``recover_folder=False`` for a tool beside a running server, whose temporary
+        files are live) and catch up unfinished ingests."""
         if self.keys.single_user:
             log.warning("single-user mode: no keys file, every request is tenant 'local' "
                         "(serve --keys-file FILE for API keys)")  # fmt: skip
         else:
             log.info("%d tenants with API keys from %s", len(self.keys.tenants),
                      self.settings.keys_file)  # fmt: skip
-        report = recover(self.store, verify=self.settings.verify_parts_on_start)
-        log.info("start-up check: %d parts checked, %d leftovers removed, %d tours damaged",
-                 report.parts_checked, len(report.removed), len(report.damaged))  # fmt: skip
+        if recover_folder:
+            report = recover(self.store, verify=self.settings.verify_parts_on_start)
+            log.info("start-up check: %d parts checked, %d leftovers removed, %d tours "
+                     "damaged", report.parts_checked, len(report.removed),
+                     len(report.damaged))  # fmt: skip
         self.memories.start()
 
     def close(self) -> None:
