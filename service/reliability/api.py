@@ -86,7 +86,7 @@ def run_api(work: Path, part: Path, max_examples: int, tours: int = 12, seed: in
              "--exclude-checks", "positive_data_acceptance", "--max-examples", str(max_examples),
              "--seed", str(seed), "-H", f"Authorization: Bearer {key}",
              "--no-color"],
-            capture_output=True, text=True, timeout=3000,
+            capture_output=True, text=True, timeout=3000, cwd=work,  # its cache goes there
         )  # fmt: skip
         took = time.perf_counter() - t0
     finally:
