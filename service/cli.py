@@ -200,6 +200,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from service._http import header_timeout_protocol
     from service.app import create_app
     from service.settings import DEFAULT_WEIGHTS_DIR, ModelPreset, Settings
 
@@ -210,9 +211,30 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         answer_threshold=args.answer_threshold,
         max_part_bytes=args.max_part_mb << 20,
         keys_file=Path(args.keys_file) if args.keys_file else None,
+        header_timeout_s=args.header_timeout_s,
+        max_pending_asks=args.max_pending_asks,
     )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    uvicorn.run(
+        create_app(settings), host=args.host, port=args.port, log_level="info",
+        http=header_timeout_protocol(settings.header_timeout_s),
+    )  # fmt: skip
+    return 0
+
+
+def _cmd_reliability(args: argparse.Namespace) -> int:
+    from service.reliability import PARTS, run_suite
+
+    def say(msg: str) -> None:
+        sys.stderr.write(f"reliability: {msg}\n")
+        sys.stderr.flush()
+
+    parts = tuple(args.parts) if args.parts else PARTS
+    result = run_suite(args.quick, parts, say, Path(args.work) if args.work else None)
+    text = json.dumps(result, indent=1, default=str)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
     return 0
 
 
@@ -315,7 +337,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        ctx.start()
+        ctx.start(recover_folder=False)  # a server may be running on the same folder
         ctx.complete_snapshot(args.tour)
         for q in args.question or []:
             parse_question(q)
@@ -373,6 +395,14 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="API keys of the tenants (emqa keys add); none: single-user mode",
     )
+    serve.add_argument(
+        "--header-timeout-s", type=float, default=10.0,
+        help="close connections whose request headers take longer (slow clients)",
+    )  # fmt: skip
+    serve.add_argument(
+        "--max-pending-asks", type=int, default=64,
+        help="questions waiting for the model at most; more answer 503 with Retry-After",
+    )  # fmt: skip
     serve.set_defaults(func=_cmd_serve)
 
     imp = sub.add_parser("import", help="real recordings to tours").add_subparsers(
@@ -520,6 +550,14 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--cache", default=None, help="keep / reuse the tours here")
     cal.add_argument("--write", action="store_true", help="store the best with the weights")
     cal.set_defaults(func=_cmd_calibrate)
+
+    rp = sub.add_parser("reliability", help="the reliability suite (docs/reliability.md)")
+    rp.add_argument("--quick", action="store_true", help="CI sizes (about a minute)")
+    rp.add_argument("--json", default=None, help="also write the figures here")
+    rp.add_argument("--parts", nargs="+", choices=("crash", "files", "api", "load", "slow"),
+                    help="only these parts (default: all)")  # fmt: skip
+    rp.add_argument("--work", default=None, help="keep data and server logs here")
+    rp.set_defaults(func=_cmd_reliability)
 
     bp = sub.add_parser("bench", help="ingest and ask speed, memory size (and: bench sim)")
     bp.add_argument("--quick", action="store_true", help="a small run, about a minute")

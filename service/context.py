@@ -42,6 +42,8 @@ from service.schemas import (
 )
 from service.settings import Settings
 from storage._durable import commit, temp_path
+from storage._faults import crash_point
+from storage.recovery import recover
 from storage.sources import SourceOptions
 from storage.tours import TourRecord, TourStore, scan_part
 
@@ -104,13 +106,21 @@ class ServiceContext:
         """One writer at a time per resumable upload (the event loop's thread only)."""
         return self._upload_locks.setdefault((tour_id, part), asyncio.Lock())
 
-    def start(self) -> None:
+    def start(self, recover_folder: bool = True) -> None:
+        """Log the mode, bring the data folder back in order after a crash (the serving process
+        only: ``recover_folder=False`` for a tool beside a running server, whose temporary
+        files are live) and catch up unfinished ingests."""
         if self.keys.single_user:
             log.warning("single-user mode: no keys file, every request is tenant 'local' "
                         "(serve --keys-file FILE for API keys)")  # fmt: skip
         else:
             log.info("%d tenants with API keys from %s", len(self.keys.tenants),
                      self.settings.keys_file)  # fmt: skip
+        if recover_folder:
+            report = recover(self.store, verify=self.settings.verify_parts_on_start)
+            log.info("start-up check: %d parts checked, %d leftovers removed, %d tours "
+                     "damaged", report.parts_checked, len(report.removed),
+                     len(report.damaged))  # fmt: skip
         self.memories.start()
 
     def close(self) -> None:
@@ -133,7 +143,7 @@ class ServiceContext:
                 frames_stored=rec.frames, frames_in_memory=rec.frames_in_memory,
                 running=self.memories.busy(rec.id),
             ),
-            last_error=rec.last_error, source=self._source_out(rec.id),
+            last_error=rec.damaged or rec.last_error, source=self._source_out(rec.id),
         )  # fmt: skip
 
     def _source_out(self, tour_id: str) -> SourceOut | None:
@@ -163,6 +173,7 @@ class ServiceContext:
 
         ``options``: how to read the recording (query parameters); the tour's first part
         fixes them, later parts are read the same way (409 when they ask otherwise)."""
+        crash_point("part:received")
         try:
             s = self.settings
             have = self.store.get(tour_id).frames

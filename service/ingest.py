@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from models.memory import SceneMemory
 from service.engine import MemoryEngine
+from storage._faults import crash_point
 from storage.conventions import MapGeometry
 from storage.exceptions import TourNotFound
 from storage.memories import LRUCache, MemoryStore
@@ -111,6 +112,9 @@ class MemoryManager:
         part = 0
         try:
             snap = self.snapshot(tour_id, rebuild=False)
+            rec = self.store.get(tour_id)
+            if snap.parts > rec.parts_in_memory:  # a crash after the save, before the record
+                self.store.set_memory_progress(tour_id, snap.parts, snap.frames)
             for p in self.store.parts(tour_id)[snap.parts :]:
                 part = p.part
                 t0 = time.perf_counter()
@@ -125,6 +129,7 @@ class MemoryManager:
                         frames=snap.frames, extra={"geom": _geom_dict(state.geom)},
                     )  # fmt: skip
                     self.cache.put(tour_id, snap, self.engine.nbytes(state))
+                crash_point("memory:saved")
                 self.store.set_memory_progress(tour_id, snap.parts, snap.frames)
                 log.info("tour %s: part %d ingested, %d frames in %.2f s", tour_id, p.part, n,
                          time.perf_counter() - t0)  # fmt: skip

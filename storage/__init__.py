@@ -10,6 +10,7 @@ from storage.exceptions import (
     TourNotFound,
 )
 from storage.memories import LRUCache, MemoryInfo, MemoryStore
+from storage.recovery import RecoveryReport, recover
 from storage.sources import Roles, SourceOptions, Up, discover
 from storage.tours import (
     TOUR_ID_PATTERN,
@@ -32,6 +33,7 @@ __all__ = [
     "PartRecord",
     "PartScan",
     "PartTooLarge",
+    "RecoveryReport",
     "Roles",
     "SourceConflict",
     "SourceOptions",
@@ -42,5 +44,6 @@ __all__ = [
     "TourStore",
     "Up",
     "discover",
+    "recover",
     "scan_part",
 ]
