@@ -274,12 +274,12 @@ def _cmd_import_mcap(args: argparse.Namespace) -> int:
     src, out = Path(args.file), Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        scan = scan_part(src, tolerance_s=args.max_dt, max_pose_gap_s=2 * args.max_dt,
-                         source=opts)  # fmt: skip
+        gap = max(args.max_pose_gap, args.max_dt)
+        scan = scan_part(src, tolerance_s=args.max_dt, max_pose_gap_s=gap, source=opts)
         assert scan.roles is not None
         progress = _Progress(f"mcap {src.name}")
         with TourWriter(tmp, color_format=ColorFormat.PNG, depth_encoding="32FC1") as w:
-            frames = read_frames(src, tolerance_s=args.max_dt, max_pose_gap_s=2 * args.max_dt,
+            frames = read_frames(src, tolerance_s=args.max_dt, max_pose_gap_s=gap,
                                  roles=scan.roles)  # fmt: skip
             for i, frame in enumerate(frames):
                 frame.index = i
@@ -437,6 +437,12 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--up", choices=("z", "y", "-y", "auto"), default="z",
                     help="the world's up axis (auto: cameras and the floor plane)")  # fmt: skip
     mc.add_argument("--max-dt", type=float, default=0.02, help="colour-depth association, s")
+    mc.add_argument(
+        "--max-pose-gap",
+        type=float,
+        default=0.1,
+        help="interpolate poses between neighbours this far apart at most, s",
+    )
     mc.set_defaults(func=_cmd_import_mcap)
 
     keys = sub.add_parser("keys", help="API keys of tenants").add_subparsers(

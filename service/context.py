@@ -179,7 +179,7 @@ class ServiceContext:
             have = self.store.get(tour_id).frames
             tol = s.frame_tolerance_s
             source = self.store.read_source(tour_id, options)
-            scan = scan_part(tmp, tolerance_s=tol, max_pose_gap_s=2 * tol,
+            scan = scan_part(tmp, tolerance_s=tol, max_pose_gap_s=max(s.max_pose_gap_s, tol),
                              max_pixels=s.max_image_pixels,
                              max_frames=max(0, s.max_frames_per_tour - have),
                              source=source)  # fmt: skip

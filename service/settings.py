@@ -32,6 +32,8 @@ class Settings(BaseModel):
     max_json_bytes: int = Field(default=64 << 10, gt=0)
     body_idle_timeout_s: float = Field(default=30.0, gt=0)
     frame_tolerance_s: float = Field(default=0.02, gt=0)  # depth/pose to colour, see NOTES
+    # poses interpolated between neighbours at most this far apart (10 Hz odometry / tf)
+    max_pose_gap_s: float = Field(default=0.1, gt=0, le=0.5)
     memory_cache_bytes: int = Field(default=1 << 30, ge=0)
     ingest_workers: int = Field(default=2, ge=1)
     ingest_batch_frames: int = Field(default=16, ge=1)

@@ -185,7 +185,7 @@ def _floor_sample(frame: TourFrame, rng: np.random.Generator) -> np.ndarray:
 
 
 def scan_part(
-    path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.04,
+    path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.1,
     max_pixels: int = 4096 * 4096, max_frames: int = 1 << 30,
     source: SourceOptions | Roles | None = None,
 ) -> PartScan:  # fmt: skip

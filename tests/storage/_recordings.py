@@ -388,6 +388,8 @@ def write_ros2(
     depth_frame: str = OPTICAL,
     k_scale: float = 1.0,
     odom_between: bool = False,
+    odom_offset_ns: int = 15_000_000,
+    odom_every: int = 0,
 ) -> Path:
     """The frames as a ROS 2 bag: /camera/color/image_raw (Image ``color`` or
     CompressedImage png), /camera/depth/image_rect_raw, /camera/color/camera_info; poses
@@ -395,8 +397,9 @@ def write_ros2(
     optical frame in map) or 'odometry' (/odom map -> base_link, plus the static part);
     ``static=False`` leaves /tf_static out; ``big_endian`` writes depth big-endian;
     ``depth_frame`` names the depth images' frame; ``k_scale`` multiplies the camera matrix;
-    ``odom_between`` publishes map -> odom on its own, 15 ms before and after each frame (not at
-    the frames' stamps: the reader must interpolate it)."""
+    ``odom_between`` publishes map -> odom on its own, ``odom_offset_ns`` before and after each
+    frame (not at the frames' stamps: the reader must interpolate it), or with ``odom_every``
+    k > 0 at the stamps of every k-th frame (and the last) only."""
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
         sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
@@ -490,7 +493,11 @@ def write_ros2(
                     publish_time=t,
                 )
             if pose == "tf" and odom_between:
-                for s_ns in (t - 15_000_000 if t >= 15_000_000 else t, t + 15_000_000):
+                off = odom_offset_ns
+                around = (t - off if t >= off else t, t + off)
+                if odom_every:
+                    around = (t,) if i % odom_every == 0 or i == len(frames) - 1 else ()
+                for s_ns in around:
                     msg = {"transforms": [_transform(s_ns, "map", "odom", map_odom_at(s_ns),
                                                      quat_order)]}  # fmt: skip
                     w.write_message("/tf", sch["tf2_msgs/msg/TFMessage"], msg, log_time=s_ns,

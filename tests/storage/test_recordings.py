@@ -61,6 +61,8 @@ VARIANTS = {
     "ros2 rgb8 32FC1 Odometry": ("ros", dict(color="rgb8", depth="32FC1", pose="odometry")),
     "ros2 rgb8 16UC1 big-endian tf chain": ("ros", dict(depth="16UC1", big_endian=True)),
     "ros2 rgb8 16UC1 tf chain, map->odom between frames": ("ros", dict(odom_between=True)),
+    "ros2 tf chain, map->odom 80 ms apart around frames": ("ros", dict(odom_between=True,
+                                                                    odom_offset_ns=40_000_000)),
 }  # fmt: skip
 
 
@@ -240,3 +242,16 @@ def test_several_fitting_topics_ask_for_a_choice(source, tmp_path) -> None:
     roles = discover(two, SourceOptions(color_topic="/camera/infra/image_raw"))
     assert roles.color == "/camera/infra/image_raw"
     assert len(list(read_frames(two, roles=roles, strict=True))) == 6
+
+
+def test_poses_further_apart_than_the_gap_bound_are_refused_with_it(source, tmp_path) -> None:
+    """test that a link published at every third frame only (gaps of three frame intervals)
+    is refused, naming the link and the 100 ms bound, and reads when the bound is raised."""
+    _, frames = source
+    step = (frames[-1].stamp_ns - frames[0].stamp_ns) / (len(frames) - 1) / 1e9
+    assert 3 * step > 0.1
+    path = write_ros2(frames, tmp_path / "slow.mcap", odom_between=True, odom_every=3)
+    with pytest.raises(InvalidTour, match=r"'map'->'odom'.*within 100 ms"):
+        scan_part(path)
+    back = scan_part(path, max_pose_gap_s=3 * step + 0.01)
+    assert back.stamps_ns == [f.stamp_ns for f in frames]
