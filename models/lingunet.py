@@ -17,8 +17,10 @@ weights of the layer that reads its skip, so the skip is never materialised; eac
 transposed conv is one matrix product per tap followed by four phase sums, and the
 half-resolution part stays split in those four phases until the 1-channel logits. On the
 2-core CPU this halves a question's decoder time (bf16, 500x500 map: 15 -> 8 ms), mostly by
-moving less memory. Questions go through it one at a time: every part of it is per question
-and memory-bound, and batches only spill the caches (8 together measured 1.4x slower).
+moving less memory; the half-resolution part runs in bands of rows whose intermediates stay in
+the caches (1000x1000: 88 -> 33 ms). Questions go through it one at a time: every part of it
+is per question and memory-bound, and 8 questions together measured 0.7-1.1x the speed of 8
+one by one.
 """
 
 from __future__ import annotations
@@ -155,23 +157,29 @@ class LingUNet(nn.Module, Checkpointable):
         wt1 = self.dec[1].weight  # (2c, c, 3, 3): (in, out, ky, kx)
         wx = wt1[:c].permute(0, 2, 3, 1).reshape(c, 9 * c).to(dt)  # columns (ky, kx, out)
         ws = torch.einsum("qij,iokl->jqklo", k2, wt1[c:]).reshape(c, -1).to(dt)
-        g1 = (x.reshape(-1, c) @ wx).view(h2, w2, nq, 9 * c)
-        g1 = g1 + (f2.reshape(-1, c) @ ws).view(h2, w2, nq, 9 * c)
-        g1 = g1.view(h2, w2, nq, 3, 3, c).permute(0, 1, 3, 4, 2, 5).reshape(h2, w2, 3, 3, -1)
-        z = F.leaky_relu(_phases(g1) + self.dec[1].bias.to(dt).repeat(nq), 0.1)
+        b1 = self.dec[1].bias.to(dt).repeat(nq)
         # head on [z, k1 f1], f1 split into the same four phases: (h2, w2, py, px, c)
         w_head = self.head[0].weight[:, :, 0, 0]  # (head_dim, 2c)
         hd = w_head.shape[0]
         wz = w_head[:, :c].t().to(dt)  # (c, head_dim)
         wf = torch.einsum("qij,hi->jqh", k1, w_head[:, c:]).reshape(c, -1).to(dt)
-        f1p = F.pad(f1, (0, 0, 0, 2 * w2 - w1, 0, 2 * h2 - h1))
-        f1p = f1p.view(h2, 2, w2, 2, c).permute(0, 2, 1, 3, 4).reshape(-1, c)
-        y = (z.reshape(-1, c) @ wz).view(h2, w2, 2, 2, nq, hd)
-        y = y + (f1p @ wf).view(h2, w2, 2, 2, nq, hd) + self.head[0].bias.to(dt)
-        y = F.leaky_relu(y, 0.1)
-        logits = (y.reshape(-1, hd) @ self.head[2].weight.view(1, hd).t().to(dt)).view(
-            h2, w2, 2, 2, nq
-        )
+        bh, wl = self.head[0].bias.to(dt), self.head[2].weight.view(1, hd).t().to(dt)
+        f1p = F.pad(f1, (0, 0, 0, 2 * w2 - w1, 0, 2 * h2 - h1)).view(h2, 2, w2, 2, c)
+        logits = x.new_empty(h2, w2, 2, 2, nq)
+        # in bands of rows, so that each band's intermediates stay in the caches
+        band = max(4, _BAND_ELEMENTS // (w2 * 9 * c * nq))
+        for r0 in range(0, h2, band):
+            r1 = min(h2, r0 + band)
+            e1 = min(h2, r1 + 1)  # one more input row: the odd output rows read it
+            g1 = (x[r0:e1].reshape(-1, c) @ wx).view(e1 - r0, w2, nq, 9 * c)
+            g1 = g1 + (f2[r0:e1].reshape(-1, c) @ ws).view(e1 - r0, w2, nq, 9 * c)
+            g1 = g1.view(e1 - r0, w2, nq, 3, 3, c).permute(0, 1, 3, 4, 2, 5)
+            z = _phases(g1.reshape(e1 - r0, w2, 3, 3, -1))[: r1 - r0]
+            z = F.leaky_relu(z + b1, 0.1)  # (rows, w2, py, px, Q * c)
+            fb = f1p[r0:r1].permute(0, 2, 1, 3, 4).reshape(-1, c)
+            y = (z.reshape(-1, c) @ wz).view(r1 - r0, w2, 2, 2, nq, hd)
+            y = F.leaky_relu(y + (fb @ wf).view(r1 - r0, w2, 2, 2, nq, hd) + bh, 0.1)
+            logits[r0:r1] = (y.reshape(-1, hd) @ wl).view(r1 - r0, w2, 2, 2, nq)
         logits = logits.permute(4, 0, 2, 1, 3).reshape(nq, 1, 2 * h2, 2 * w2)[..., :h1, :w1]
         logits = logits.float() + self.head[2].bias.float()
         logits = F.interpolate(logits, size=tuple(size), mode="bilinear", align_corners=False)
@@ -191,6 +199,9 @@ class LingUNet(nn.Module, Checkpointable):
         if memory.shape[0] != 1:
             raise ValueError(f"answer_batch takes one memory, got a batch of {memory.shape[0]}")
         return self.decode(self.encode(memory), q, (memory.shape[-2], memory.shape[-1]))
+
+
+_BAND_ELEMENTS = 1 << 21  # a band's (rows, w2, Q, 9c) tap products: 4 MB in bf16
 
 
 def _phases(g: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from models import lingunet
 from models.lingunet import LingUNet, LingUNetConfig
 from models.losses import masked_cross_entropy, prior_bias, sigmoid_focal_loss
 from tests.models._model_helpers import assert_all_grads
@@ -82,10 +83,15 @@ def test_masked_cross_entropy_ignores_unobserved_cells() -> None:
                        masked_cross_entropy(other, target, mask))  # fmt: skip
 
 
+@pytest.mark.parametrize("bands", ["one", "many"])
 @pytest.mark.parametrize("size", [(32, 32), (37, 29), (9, 50)])
-def test_tap_decoder_equals_the_transposed_convs(size: tuple[int, int]) -> None:
-    """test that the inference decoder (folded kernels, per-tap products, four phases) gives
-    the layers' own logits on even and odd maps, in fp32 and close in bf16."""
+def test_tap_decoder_equals_the_transposed_convs(size: tuple[int, int], bands: str,
+                                                 monkeypatch) -> None:  # fmt: skip
+    """test that the inference decoder (folded kernels, per-tap products, four phases, in one
+    band of rows or in bands of 4) gives the layers' own logits on even and odd maps, in fp32
+    and close in bf16."""
+    if bands == "many":
+        monkeypatch.setattr(lingunet, "_BAND_ELEMENTS", 1)
     torch.manual_seed(0)
     net = LingUNet(LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, out_stride=2))
     for p in net.parameters():  # biases matter: make them non-trivial
