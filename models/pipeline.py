@@ -41,6 +41,7 @@ __all__ = ["Frames", "OutputSpace", "Pipeline", "PipelineConfig", "egocentric_lo
 # the LingUNet's reach into unobserved, all-zero memory), its corner on the 2**levels lattice so
 # the strided convs see the same grid as on the whole map.
 ANSWER_MARGIN_CELLS = 32
+QUESTION_CACHE_SIZE = 4096  # question embeddings kept (64 floats each)
 
 CHECKPOINT_FILES = {
     "encoder": "encoder.safetensors",
@@ -149,6 +150,7 @@ class Pipeline:
         self.memory_model = memory_model.eval()
         self.lingunet = lingunet.eval()
         self.question_encoder = question_encoder.eval()
+        self._q_cache: dict[str, torch.Tensor] = {}  # text -> embedding (insertion-ordered)
         self.set_fast(True)
 
     def set_fast(self, fast: bool) -> Pipeline:
@@ -296,11 +298,26 @@ class Pipeline:
         state.cache[slot] = (key, value)
         return value
 
+    def _question_embeddings(self, questions: list[str]) -> torch.Tensor:
+        """`QuestionEncoder.encode_texts`, each text's embedding kept (the weights are fixed;
+        a service hears the same questions again and again): an LSTM call costs more than a
+        small map's decoding."""
+        cache = self._q_cache
+        got = {t: cache[t] for t in questions if t in cache}
+        missing = [t for t in dict.fromkeys(questions) if t not in got]
+        if missing:
+            for t, e in zip(missing, self.question_encoder.encode_texts(missing), strict=True):
+                got[t] = e.clone()
+                while cache and len(cache) >= QUESTION_CACHE_SIZE:
+                    cache.pop(next(iter(cache)))  # the oldest
+                cache[t] = got[t]
+        return torch.stack([got[t] for t in questions])
+
     @torch.no_grad()
     def answer_many(self, state: SceneMemory, questions: list[str]) -> torch.Tensor:
         """(Q, rows, cols) float32 answer probabilities, one memory encoding for all the
         questions (zero on never-observed cells)."""
-        q = self.question_encoder.encode_texts(questions)  # (Q, q_dim)
+        q = self._question_embeddings(questions)  # (Q, q_dim)
         if not self.fast:  # the reference: the whole map, fp32, nothing kept
             probs = torch.sigmoid(self.lingunet.answer_batch(self.memory_input(state), q))
             return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)

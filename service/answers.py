@@ -1,12 +1,14 @@
-"""Answering: questions on one memory share a pass (`AnswerBatcher`), masks become PNGs and
-connected regions (`instances`), top-down answers become egocentric masks."""
+"""Answering: questions answered in arrival order on one inference thread (`AnswerQueue`),
+masks become PNGs and connected regions (`instances`), top-down answers become egocentric
+masks."""
 
 from __future__ import annotations
 
 import base64
+import queue
 import threading
-import time
-from dataclasses import dataclass, field
+from concurrent.futures import Future
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -15,7 +17,7 @@ from models.memory import SceneMemory
 from service.engine import MemoryEngine
 from storage.conventions import MapGeometry
 
-__all__ = ["AnswerBatcher", "Region", "png_base64", "regions"]
+__all__ = ["AnswerQueue", "Region", "png_base64", "regions"]
 
 
 def png_base64(mask: np.ndarray) -> str:
@@ -26,52 +28,53 @@ def png_base64(mask: np.ndarray) -> str:
     return base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-@dataclass
-class _Batch:
-    questions: list[str] = field(default_factory=list)
-    done: threading.Event = field(default_factory=threading.Event)
-    result: np.ndarray | None = None
-    error: BaseException | None = None
-    closed: bool = False
+class AnswerQueue:
+    """Questions answered one at a time, in arrival order, on one inference thread.
 
+    A question's model work (the cached LingUNet encoding aside) is all per question and bound
+    by memory bandwidth: answered side by side in request threads they only contend for the
+    two cores (and every torch call brings its own OpenMP team), and answered as a batch each
+    waits for the whole batch. In order, one at a time, a question waits for those before it
+    only: `emqa reliability --parts load` measured the difference (docs/reliability.md). The
+    rest of an ask (regions, PNGs, egocentric masks) stays in the request's thread."""
 
-class AnswerBatcher:
-    """Questions arriving on the same memory snapshot within ``window_s`` of each other are
-    answered in one `MemoryEngine.answer` call (one memory encoding, batched decodes)."""
-
-    def __init__(self, engine: MemoryEngine, window_s: float) -> None:
+    def __init__(self, engine: MemoryEngine) -> None:
         self.engine = engine
-        self.window_s = window_s
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
-        self._pending: dict[int, _Batch] = {}
 
     def answer(self, state: SceneMemory, question: str) -> np.ndarray:
         """(rows, cols) float32 probabilities for one question (blocks; call off the loop)."""
-        key = id(state)
+        self._ensure_worker()
+        done: Future = Future()
+        self._queue.put((state, question, done))
+        return done.result()
+
+    def close(self) -> None:
+        """Stop the inference thread once the questions already queued are answered."""
         with self._lock:
-            batch = self._pending.get(key)
-            leader = batch is None
-            if batch is None:
-                batch = self._pending[key] = _Batch()
-            index = len(batch.questions)
-            batch.questions.append(question)
-        if leader:
-            if self.window_s > 0:
-                time.sleep(self.window_s)
-            with self._lock:
-                self._pending.pop(key, None)
+            thread, self._thread = self._thread, None
+        if thread is not None:
+            self._queue.put(None)
+            thread.join()
+
+    def _ensure_worker(self) -> None:
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._work, name="emqa-answers",
+                                                daemon=True)  # fmt: skip
+                self._thread.start()
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            state, question, done = item
+            if not done.set_running_or_notify_cancel():
+                continue
             try:
-                batch.result = self.engine.answer(state, batch.questions)
-            except BaseException as e:
-                batch.error = e
-            finally:
-                batch.done.set()
-        else:
-            batch.done.wait()
-        if batch.error is not None:
-            raise batch.error
-        assert batch.result is not None
-        return batch.result[index]
+                done.set_result(self.engine.answer(state, [question])[0])
+            except BaseException as e:  # the asker gets it; the worker goes on
+                done.set_exception(e)
 
 
 @dataclass(frozen=True)

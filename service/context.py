@@ -18,7 +18,7 @@ import numpy as np
 
 from models.pipeline import OutputSpace
 from models.question import QuestionType, parse_question
-from service.answers import AnswerBatcher, png_base64, regions
+from service.answers import AnswerQueue, png_base64, regions
 from service.auth import KeyRing, RateLimiter, Tenant
 from service.engine import MemoryEngine
 from service.errors import Busy, FrameOutOfRange, MemoryEmpty, QuotaExceeded
@@ -62,8 +62,9 @@ class ServiceContext:
         self.memories = MemoryManager(
             self.store, self.engine, cache_bytes=settings.memory_cache_bytes,
             workers=settings.ingest_workers, batch_frames=settings.ingest_batch_frames,
+            nice=settings.ingest_nice,
         )  # fmt: skip
-        self.batcher = AnswerBatcher(self.engine, settings.ask_batch_window_ms / 1000.0)
+        self.answers = AnswerQueue(self.engine)
         self._upload_locks: dict[tuple[str, int], asyncio.Lock] = {}
         t = settings.answer_threshold
         self.threshold = t if t is not None else self.engine.pipeline.cfg.answer_threshold
@@ -124,6 +125,7 @@ class ServiceContext:
         self.memories.start()
 
     def close(self) -> None:
+        self.answers.close()
         self.memories.close()
         self.store.close()
 
@@ -261,7 +263,7 @@ class ServiceContext:
         snap = self._ready_snapshot(tour_id)
         state, g = snap.state, snap.state.geom
         answers = [
-            AnswerProducts(q, self.batcher.answer(state, q) >= self.threshold)
+            AnswerProducts(q, self.answers.answer(state, q) >= self.threshold)
             for q in self.store.questions(tour_id)
         ]
         every = max(1, math.ceil(snap.frames / max_mask_frames))
@@ -315,7 +317,7 @@ class ServiceContext:
         ):
             raise FrameOutOfRange(req.frames, snap.frames, s.max_egocentric_frames)
         state, geom = snap.state, snap.state.geom
-        probs = self.batcher.answer(state, req.question)  # (rows, cols)
+        probs = self.answers.answer(state, req.question)  # (rows, cols)
         mask = probs >= self.threshold
         self.store.record_question(tour_id, req.question)
         found = regions(mask, geom, s.min_instance_cells, s.max_instances)

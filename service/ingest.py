@@ -3,13 +3,15 @@ the memory after each part and publishes it to an LRU cache; readers take immuta
 
 One tour ingests on one worker at a time (its parts in order); different tours ingest in
 parallel on ``ingest_workers`` threads. A question never waits for an ingest: it reads the last
-published snapshot.
+published snapshot. The workers run at a lower CPU priority (``nice``, Linux): a question is
+someone waiting, an ingest is background work that catches up when questions leave the CPU.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +39,18 @@ class Snapshot:
     frames: int
 
 
+def _lower_priority(nice: int) -> None:
+    """Raise this thread's nice value by ``nice`` (Linux threads are scheduled one by one;
+    the threads torch starts from here inherit it). Elsewhere: nothing, logged once."""
+    if nice <= 0:
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except (AttributeError, OSError) as e:
+        log.info("ingest workers keep the normal priority (%s)", e)
+
+
 def _geom_dict(g: MapGeometry) -> dict:
     return g.to_dict()
 
@@ -46,14 +60,15 @@ class MemoryManager:
 
     def __init__(
         self, store: TourStore, engine: MemoryEngine, *, cache_bytes: int, workers: int,
-        batch_frames: int = 16,
+        batch_frames: int = 16, nice: int = 0,
     ) -> None:  # fmt: skip
         self.store = store
         self.engine = engine
         self.memories = MemoryStore(store.tours_dir)
         self.cache: LRUCache[Snapshot] = LRUCache(cache_bytes)
         self.batch_frames = batch_frames
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="emqa-ingest")
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="emqa-ingest",
+                                        initializer=_lower_priority, initargs=(nice,))  # fmt: skip
         self._lock = threading.Lock()
         self._load_locks: dict[str, threading.Lock] = {}
         self._running: set[str] = set()

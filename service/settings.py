@@ -37,7 +37,8 @@ class Settings(BaseModel):
     memory_cache_bytes: int = Field(default=1 << 30, ge=0)
     ingest_workers: int = Field(default=2, ge=1)
     ingest_batch_frames: int = Field(default=16, ge=1)
-    ask_batch_window_ms: float = Field(default=2.0, ge=0)
+    # ingest threads' nice increment: questions first (0: the same priority as requests)
+    ingest_nice: int = Field(default=10, ge=0, le=19)
     # None: the threshold calibrated with the weights (pipeline.json answer_threshold)
     answer_threshold: float | None = Field(default=None, gt=0, lt=1)
     min_instance_cells: int = Field(default=100, ge=1)  # 0.04 m² at 2 cm: no specks

@@ -528,7 +528,11 @@ class TourStore:
         return {r["idx"]: r["stamp_ns"] for r in rows}
 
     def record_question(self, tour_id: str, question: str) -> None:
-        """Remember a question asked of the tour (once per distinct text), for the export."""
+        """Remember a question asked of the tour (once per distinct text), for the export.
+        A question already remembered costs a read, not a commit (and its fsync)."""
+        if self._query("SELECT 1 FROM questions WHERE tour_id = ? AND question = ?",
+                       (tour_id, question)):  # fmt: skip
+            return
         with self._tx() as db:
             db.execute("INSERT OR IGNORE INTO questions VALUES (?, ?, ?)",
                        (tour_id, question, time.time_ns()))  # fmt: skip

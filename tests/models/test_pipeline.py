@@ -90,3 +90,20 @@ def test_fast_answers_match_the_reference_path_and_follow_updates() -> None:
     fast, ref = both()
     assert fast.shape == ref.shape == (2, state.geom.rows, state.geom.cols)
     assert (fast - ref).abs().max() < 0.02
+
+
+def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> None:
+    """test that kept question embeddings equal fresh ones, repeated texts included, and
+    that the store stays bounded."""
+    import models.pipeline as pipeline_module
+
+    monkeypatch.setattr(pipeline_module, "QUESTION_CACHE_SIZE", 3)
+    pipe = tiny_pipeline()
+    texts = ["where is my couch?", "where did you see the bed?", "where is my couch?",
+             "where did you last see the sink?", "where did you first see the plant?"]  # fmt: skip
+    with torch.no_grad():
+        fresh = pipe.question_encoder.encode_texts(texts)
+        kept = pipe._question_embeddings(texts)
+        again = pipe._question_embeddings(texts[:2])
+    assert torch.allclose(kept, fresh, atol=1e-6) and torch.allclose(again, fresh[:2], atol=1e-6)
+    assert len(pipe._q_cache) <= 3

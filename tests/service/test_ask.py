@@ -8,6 +8,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
@@ -158,3 +159,29 @@ def test_a_memory_of_another_model_is_rebuilt(tmp_path, tour):
         assert wait_ready(c, tour_id)["frames_in_memory"] == 16
         info = json.loads((other.data_dir / "tours" / tour_id / "memory.json").read_text())
         assert info["model_version"] == c.get("/health").json()["model"] != old_model
+
+
+def test_concurrent_asks_are_answered_in_turn_with_the_same_masks(client, tour):
+    """test that questions asked from 8 threads at once get the masks they get one by one
+    (the inference queue), and that an error in one answer reaches its asker only."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from models.memory import SceneMemory
+    from storage.conventions import MapGeometry
+
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    qs = [f"where did you {w}see the {c}?" for w in ("", "first ", "last ")
+          for c in ("sofa", "bed", "chair", "table")]  # fmt: skip
+    alone = [_ask(client, tour_id, question=q)["topdown"]["png_base64"] for q in qs]
+    with ThreadPoolExecutor(8) as pool:
+        together = list(pool.map(lambda q: _ask(client, tour_id, question=q), qs))
+    assert [a["topdown"]["png_base64"] for a in together] == alone
+    answers = client.app.state.ctx.answers
+    empty = SceneMemory.create(8, MapGeometry(0.0, 0.0, 0.02, 0, 0), 256)
+    with ThreadPoolExecutor(2) as pool:
+        bad = pool.submit(answers.answer, empty, qs[0])
+        good = pool.submit(lambda: _ask(client, tour_id, question=qs[1]))
+        with pytest.raises(ValueError, match="empty"):
+            bad.result()
+        assert good.result()["topdown"]["png_base64"] == alone[1]
