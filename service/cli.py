@@ -213,8 +213,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         keys_file=Path(args.keys_file) if args.keys_file else None,
         header_timeout_s=args.header_timeout_s,
         max_pending_asks=args.max_pending_asks,
+        switch_interval_ms=args.switch_interval_ms,
     )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
+    # the inference thread's many short torch calls each take the GIL back from request
+    # threads: a shorter switch interval than Python's 5 ms lets it in sooner (docs/reliability.md)
+    sys.setswitchinterval(settings.switch_interval_ms / 1000)
     uvicorn.run(
         create_app(settings), host=args.host, port=args.port, log_level="info",
         http=header_timeout_protocol(settings.header_timeout_s),
@@ -402,6 +406,10 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--max-pending-asks", type=int, default=64,
         help="questions waiting for the model at most; more answer 503 with Retry-After",
+    )  # fmt: skip
+    serve.add_argument(
+        "--switch-interval-ms", type=float, default=0.5,
+        help="the interpreter's thread switch interval (Python's default: 5 ms)",
     )  # fmt: skip
     serve.set_defaults(func=_cmd_serve)
 

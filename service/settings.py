@@ -39,6 +39,8 @@ class Settings(BaseModel):
     ingest_batch_frames: int = Field(default=16, ge=1)
     # ingest threads' nice increment: questions first (0: the same priority as requests)
     ingest_nice: int = Field(default=10, ge=0, le=19)
+    # sys.setswitchinterval of `emqa serve` (the process's, so set there, not by create_app)
+    switch_interval_ms: float = Field(default=0.5, gt=0, le=100)
     # None: the threshold calibrated with the weights (pipeline.json answer_threshold)
     answer_threshold: float | None = Field(default=None, gt=0, lt=1)
     min_instance_cells: int = Field(default=100, ge=1)  # 0.04 m² at 2 cm: no specks
