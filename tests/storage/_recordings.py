@@ -159,6 +159,14 @@ def write_foxglove(
             msg.timestamp.seconds, msg.timestamp.nanos = sec, nsec
             return msg
 
+        def raw(topic: str, encoding: str, data: bytes, step: int, t: int = t, w: int = w,
+                h: int = h) -> None:  # fmt: skip
+            m = ts(RawImage(frame_id=frame_id, width=w, height=h, encoding=encoding, step=step,
+                            data=data))  # fmt: skip
+            fields = dict(timestamp=_stamp_json(t), frame_id=frame_id, width=w, height=h,
+                          encoding=encoding, step=step, data=_b64(data))  # fmt: skip
+            out.put(topic, "foxglove.RawImage", m, t, fields)
+
         if i == 0 and calibration:
             k = [float(v) for v in f.intr.K.ravel()]
             m = ts(CameraCalibration(frame_id=frame_id, width=w, height=h, K=k))
@@ -178,42 +186,8 @@ def write_foxglove(
             )
             out.put("/cam/image", "foxglove.CompressedImage", m, t, fields)
         else:
-            data, step = color_bytes(f.rgb, color)
-            m = ts(
-                RawImage(frame_id=frame_id, width=w, height=h, encoding=color, step=step, data=data)
-            )
-            out.put(
-                "/cam/image",
-                "foxglove.RawImage",
-                m,
-                t,
-                dict(
-                    timestamp=_stamp_json(t),
-                    frame_id=frame_id,
-                    width=w,
-                    height=h,
-                    encoding=color,
-                    step=step,
-                    data=_b64(data),
-                ),
-            )
-        data, step = depth_bytes(f.depth_m, depth, depth_scale)
-        m = ts(RawImage(frame_id=frame_id, width=w, height=h, encoding=depth, step=step, data=data))
-        out.put(
-            "/cam/depth",
-            "foxglove.RawImage",
-            m,
-            t,
-            dict(
-                timestamp=_stamp_json(t),
-                frame_id=frame_id,
-                width=w,
-                height=h,
-                encoding=depth,
-                step=step,
-                data=_b64(data),
-            ),
-        )
+            raw("/cam/image", color, *color_bytes(f.rgb, color))
+        raw("/cam/depth", depth, *depth_bytes(f.depth_m, depth, depth_scale))
         c2w = f.c2w if edit_pose is None else edit_pose(f.c2w)
         if pose == "chain":
             links = chain_transforms(c2w, f.stamp_ns)

@@ -11,32 +11,14 @@ import sys
 import textwrap
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from storage.conventions import Intrinsics
 from storage.memories import MemoryStore
 from storage.recovery import recover
-from storage.tourfile import TourFrame, TourWriter
-from storage.tours import TourStatus, TourStore, scan_part
+from storage.tours import TourStatus, TourStore
+from tests.storage._parts import add_part, small_part
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _part(path: Path, start: int, n: int) -> Path:
-    intr = Intrinsics.from_hfov(32, 24)
-    with TourWriter(path) as w:
-        for i in range(start, start + n):
-            rgb = np.full((24, 32, 3), i % 255, np.uint8)
-            w.write_frame(TourFrame(i, i * 100_000_000, rgb, np.ones((24, 32), np.float32), intr,
-                                    np.eye(4)))  # fmt: skip
-    return path
-
-
-def _add(store: TourStore, tour_id: str, part: int, src: Path):
-    tmp = store.incoming_path(tour_id)
-    tmp.write_bytes(src.read_bytes())
-    return store.add_part(tour_id, part, tmp, scan_part(tmp))
 
 
 def _crash_adding(data: Path, tour_id: str, part: int, src: Path, step: str) -> None:
@@ -67,10 +49,10 @@ def test_a_crash_adding_a_part_leaves_the_index_and_files_consistent(tmp_path, s
     file, part 1 intact, and part 2 either stored whole (crash after the index commit) or
     absent so that sending it again stores it."""
     data = tmp_path / "d"
-    a, b = _part(tmp_path / "a.mcap", 0, 3), _part(tmp_path / "b.mcap", 3, 2)
+    a, b = small_part(tmp_path / "a.mcap", 0, 3), small_part(tmp_path / "b.mcap", 3, 2)
     store = TourStore(data)
     tid = store.create("t").id
-    _add(store, tid, 1, a)
+    add_part(store, tid, 1, a)
     store.close()
     _crash_adding(data, tid, 2, b, step)
     store = TourStore(data)
@@ -85,7 +67,7 @@ def test_a_crash_adding_a_part_leaves_the_index_and_files_consistent(tmp_path, s
         assert [p.part for p in parts] == [1]
         assert sorted(p.name for p in (data / "tours" / tid / "parts").iterdir()) == [
             "000001.mcap"]  # fmt: skip
-        assert _add(store, tid, 2, b)[1]  # the resend stores it
+        assert add_part(store, tid, 2, b)[1]  # the resend stores it
     assert store.get(tid).frames == 5
 
 
@@ -94,10 +76,10 @@ def test_a_missing_or_changed_part_marks_the_tour_damaged(tmp_path):
     bit, leaves intact tours alone, and that damaged tours are not scheduled for ingest."""
     data = tmp_path / "d"
     store = TourStore(data)
-    src = _part(tmp_path / "a.mcap", 0, 3)
+    src = small_part(tmp_path / "a.mcap", 0, 3)
     ids = [store.create(n).id for n in ("ok", "gone", "cut", "flip")]
     for tid in ids:
-        _add(store, tid, 1, src)
+        add_part(store, tid, 1, src)
     store.part_path(ids[1], 1).unlink()
     raw = src.read_bytes()
     store.part_path(ids[2], 1).write_bytes(raw[:-10])

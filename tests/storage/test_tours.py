@@ -2,39 +2,19 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import numpy as np
 import pytest
 
-from storage.conventions import Intrinsics
 from storage.exceptions import InvalidTour, PartConflict, PartOutOfOrder, TourNotFound
-from storage.tourfile import TourFrame, TourWriter
 from storage.tours import TourStatus, TourStore, scan_part
-
-
-def _part(path: Path, start: int, n: int) -> Path:
-    intr = Intrinsics.from_hfov(32, 24)
-    with TourWriter(path) as w:
-        for i in range(start, start + n):
-            rgb = np.full((24, 32, 3), i % 255, np.uint8)
-            w.write_frame(TourFrame(i, i * 100_000_000, rgb, np.ones((24, 32), np.float32), intr,
-                                    np.eye(4)))  # fmt: skip
-    return path
-
-
-def _add(store: TourStore, tour_id: str, part: int, src: Path):
-    tmp = store.incoming_path(tour_id)
-    tmp.write_bytes(src.read_bytes())
-    return store.add_part(tour_id, part, tmp, scan_part(tmp))
+from tests.storage._parts import add_part, small_part
 
 
 def test_parts_are_stored_numbered_and_survive_reopening(tmp_path):
     """test that stored parts, frames and stamps are there after reopening the store."""
     store = TourStore(tmp_path / "d")
     tour_id = store.create("t").id
-    a, b = _part(tmp_path / "a.mcap", 0, 3), _part(tmp_path / "b.mcap", 3, 2)
-    assert _add(store, tour_id, 1, a)[1] and _add(store, tour_id, 2, b)[1]
+    a, b = small_part(tmp_path / "a.mcap", 0, 3), small_part(tmp_path / "b.mcap", 3, 2)
+    assert add_part(store, tour_id, 1, a)[1] and add_part(store, tour_id, 2, b)[1]
     store.close()
     store = TourStore(tmp_path / "d")
     rec = store.get(tour_id)
@@ -49,12 +29,12 @@ def test_the_same_part_again_is_no_change_and_other_bytes_conflict(tmp_path):
     """test that a repeated part is (stored, False) and other bytes raise PartConflict."""
     store = TourStore(tmp_path / "d")
     tour_id = store.create().id
-    a = _part(tmp_path / "a.mcap", 0, 3)
-    first, created = _add(store, tour_id, 1, a)
-    again, created_again = _add(store, tour_id, 1, a)
+    a = small_part(tmp_path / "a.mcap", 0, 3)
+    first, created = add_part(store, tour_id, 1, a)
+    again, created_again = add_part(store, tour_id, 1, a)
     assert created and not created_again and again == first
     with pytest.raises(PartConflict):
-        _add(store, tour_id, 1, _part(tmp_path / "b.mcap", 0, 2))
+        add_part(store, tour_id, 1, small_part(tmp_path / "b.mcap", 0, 2))
     assert store.get(tour_id).frames == 3
 
 
@@ -62,11 +42,11 @@ def test_gaps_and_stamps_going_back_are_refused(tmp_path):
     """test that part 3 after part 1, or a part not later in time, raise PartOutOfOrder."""
     store = TourStore(tmp_path / "d")
     tour_id = store.create().id
-    _add(store, tour_id, 1, _part(tmp_path / "a.mcap", 0, 3))
+    add_part(store, tour_id, 1, small_part(tmp_path / "a.mcap", 0, 3))
     with pytest.raises(PartOutOfOrder, match="the next is 2"):
-        _add(store, tour_id, 3, _part(tmp_path / "c.mcap", 3, 2))
+        add_part(store, tour_id, 3, small_part(tmp_path / "c.mcap", 3, 2))
     with pytest.raises(PartOutOfOrder, match="not after"):
-        _add(store, tour_id, 2, _part(tmp_path / "b.mcap", 2, 2))
+        add_part(store, tour_id, 2, small_part(tmp_path / "b.mcap", 2, 2))
     assert store.get(tour_id).parts == 1
     assert sorted(p.name for p in (store.tour_dir(tour_id) / "parts").iterdir()) == ["000001.mcap"]
 
@@ -85,7 +65,7 @@ def test_delete_removes_rows_and_files(tmp_path):
     """test that delete drops the tour's rows and directory."""
     store = TourStore(tmp_path / "d")
     tour_id = store.create().id
-    _add(store, tour_id, 1, _part(tmp_path / "a.mcap", 0, 2))
+    add_part(store, tour_id, 1, small_part(tmp_path / "a.mcap", 0, 2))
     store.delete(tour_id)
     assert store.page() == ([], 0) and not store.tour_dir(tour_id).exists()
     assert store.frame_stamps(tour_id, [0]) == {}
