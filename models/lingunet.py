@@ -8,6 +8,14 @@ answer logit per cell (sigmoid at inference). The last bias starts at log(p / (1
 No normalisation layers: a cell's answer then depends on its neighbourhood only, not on how much
 empty map surrounds it (instance norm would change every answer as the map grows).
 
+Global context (``global_context``, the shipped heads): "where did you first see the sofa?"
+compares every sofa of the tour, but a cell's receptive field is a few dozen cells wide. So
+the deepest conditioned skip (1/8 resolution) gets, added everywhere, a small MLP of its
+per-channel maximum over the blocks holding observed cells: what the question's kernel found
+anywhere on the map (e.g. the earliest time bin with sofa-like features). Unobserved blocks are
+left out, so the service's crop of the map answers as the whole map does; the MLP's last layer
+starts at zero, so a trained plain LingUNet loads into it unchanged.
+
 The encoder depends on the memory only, so `LingUNet.answer_batch` runs it once for all the
 questions about one memory; the per-question part (text kernels + decoder) is batched.
 
@@ -44,7 +52,9 @@ class LingUNetConfig:
     (the paper: 128); prior: initial answer probability (positive-cell fraction); out_stride:
     1 decodes back to full resolution (the paper), 2 stops at half resolution and upsamples the
     logits bilinearly (the full-resolution transposed conv and head are most of a question's
-    cost; answers are objects tens of cells wide)."""
+    cost; answers are objects tens of cells wide); global_context: the deepest conditioned skip
+    also gets, through a small MLP, its per-channel maximum over the map's observed blocks
+    (module doc)."""
 
     in_channels: int = 64 + 20
     q_dim: int = 64
@@ -52,6 +62,7 @@ class LingUNetConfig:
     head_dim: int = 32
     prior: float = 0.01
     out_stride: int = 1
+    global_context: bool = False
 
     def __post_init__(self) -> None:
         if self.out_stride not in (1, 2):
@@ -87,15 +98,32 @@ class LingUNet(nn.Module, Checkpointable):
             nn.Conv2d(cfg.head_dim, 1, 1),
         )
         nn.init.constant_(self.head[-1].bias, prior_bias(cfg.prior))
+        if cfg.global_context:
+            self.glob = nn.Sequential(nn.Linear(c, c), nn.LeakyReLU(0.1, inplace=True),
+                                      nn.Linear(c, c))  # fmt: skip
+            nn.init.zeros_(self.glob[-1].weight)  # starts as the plain LingUNet
+            nn.init.zeros_(self.glob[-1].bias)
 
     def encode(self, memory: torch.Tensor) -> list[torch.Tensor]:
         """memory: (B, in_channels, H, W) -> the three levels' features, (B, width, H/2^l, W/2^l)
-        for l = 1, 2, 3 (sizes rounded up)."""
+        for l = 1, 2, 3 (sizes rounded up); with ``global_context`` a fourth entry, (B, 1, H/8,
+        W/8) bool: the 8x8 blocks holding any non-zero input (observed cells)."""
         feats, x = [], memory
         for enc in self.enc:
             x = enc(x)
             feats.append(x)
+        if self.config.global_context:
+            seen = (memory != 0).any(1, keepdim=True).float()
+            feats.append(F.max_pool2d(seen, 8, 8, ceil_mode=True) > 0)
         return feats
+
+    def _global(self, s3: torch.Tensor, blocks: torch.Tensor) -> torch.Tensor:
+        """The global-context term of the deepest skip: s3 (Q, c, h, w) conditioned features,
+        blocks (1 or Q, 1, h, w) bool -> (Q, c), the MLP of each channel's maximum over the
+        observed blocks (zero where none is)."""
+        masked = s3.float().masked_fill(~blocks.bool(), float("-inf")).amax(dim=(-2, -1))
+        pooled = torch.where(torch.isfinite(masked), masked, torch.zeros_like(masked))
+        return self.glob(pooled.to(self.glob[0].weight.dtype))
 
     def decode(
         self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int], taps: bool = False
@@ -111,7 +139,7 @@ class LingUNet(nn.Module, Checkpointable):
         c = self.config.width
         qn = F.normalize(q, dim=-1)  # (Q, q_dim), L2-normalised as the appendix
         skips = []
-        for feat, fc in zip(enc, self.text_kernels, strict=True):
+        for feat, fc in zip(enc[: self.levels], self.text_kernels, strict=True):
             k = fc(qn).view(-1, c, c)  # (Q, c_out, c_in): one 1x1 kernel per question
             if feat.shape[0] == 1:  # shared encoder pass: one (Q*c, c) @ (c, h*w) product
                 skips.append(torch.einsum("qoc,chw->qohw", k, feat[0]))  # (Q, c, h, w)
@@ -119,6 +147,8 @@ class LingUNet(nn.Module, Checkpointable):
                 skips.append(torch.einsum("qoc,qchw->qohw", k, feat))  # (Q, c, h, w)
         sizes = [*(s.shape[-2:] for s in skips[-2::-1]), torch.Size(size)]  # decoder outputs
         x = skips[-1]  # (Q, c, H/8, W/8)
+        if self.config.global_context:
+            x = x + self._global(x, enc[self.levels])[:, :, None, None].to(x.dtype)
         for i, dec in enumerate(self.dec):
             x = F.leaky_relu(dec(x, output_size=sizes[i]), 0.1)  # (Q, c, 2x the size, rounded)
             if i < self.levels - 1:
@@ -146,11 +176,16 @@ class LingUNet(nn.Module, Checkpointable):
         dt = enc[0].dtype
         qn = F.normalize(q.float(), dim=-1)
         k1, k2, k3 = (fc(qn).view(nq, c, c) for fc in self.text_kernels)  # (Q, out, in)
-        f1, f2, f3 = (e[0].permute(1, 2, 0) for e in enc)  # (h, w, c) each
+        f1, f2, f3 = (e[0].permute(1, 2, 0) for e in enc[: self.levels])  # (h, w, c) each
         (h1, w1), (h2, w2), (h3, w3) = (f.shape[:2] for f in (f1, f2, f3))
         # dec[0] on k3 f3: the kernel folded into the taps; columns (ky, kx, question, out)
         wt0 = torch.einsum("qij,iokl->jklqo", k3, self.dec[0].weight).reshape(c, -1).to(dt)
         g0 = (f3.reshape(-1, c) @ wt0).view(h3, w3, 3, 3, nq * c)
+        if self.config.global_context:  # + the constant map u: its taps, the same everywhere
+            s3 = torch.einsum("qij,jhw->qihw", k3.to(dt), enc[2][0])
+            u = self._global(s3, enc[self.levels][0])  # (Q, c)
+            gu = torch.einsum("qi,iokl->klqo", u.float(), self.dec[0].weight).reshape(3, 3, -1)
+            g0 = g0 + gu.to(dt)
         x = _phases(g0).permute(0, 2, 1, 3, 4).reshape(2 * h3, 2 * w3, nq, c)[:h2, :w2]
         x = F.leaky_relu(x + self.dec[0].bias.to(dt), 0.1)  # (h2, w2, Q, c)
         # dec[1] on [x, k2 f2]: x's taps plus f2's through the folded kernels

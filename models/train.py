@@ -4,12 +4,15 @@ Stages (each resumable: its state is saved every few minutes under ``OUT/.train/
 
 1. ``encoder``: RedNet-style RGB-D encoder, 13-class egocentric segmentation, pixel-wise CE.
 2. ``memory``: SMNet GRU + decoder on 20-step short tours with 250x250 crops, encoder frozen,
-   CE masked by the observed cells against the ground-truth top-down map.
+   CE masked by the observed cells against the ground-truth top-down map; after
+   ``MEMORY_DECODER_FROM_MINUTES`` the GRU is frozen and the decoder alone trains on memories
+   built once, of short tours and of the qa stage's longer windows.
 3. ``qa``: LingUNet + question LSTM on the short tours' questions, focal loss (gamma 2), Adam
    lr 2e-4, weight decay 4e-4, gradient accumulation 4 (the appendix); three heads trained side by
    side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly. After
    ``QA_LONG_FROM_MINUTES``, three steps in four go to longer windows (100-400 steps on
-   320-512-cell crops), closer to the whole tours the heads answer about in service.
+   320-512-cell crops), closer to the whole tours the heads answer about in service. The two
+   memory-based heads are LingUNets with global context (`models.lingunet`).
 
 Data: ``DATA/train/*.mcap`` (and ``DATA/val/*.mcap`` for the figures), made by
 ``emqa sim dataset``. Output: a weights folder that ``Pipeline.from_dir`` loads, plus ``ours/``
@@ -56,6 +59,8 @@ CALIBRATION_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 CROP = 250
 # the qa stage's second phase: (steps, crop cells) windows closer to whole tours
 QA_LONG_WINDOWS = ((100, 320), (200, 400), (400, 512))
+# the memory stage's second phase: the GRU frozen, its decoder on short tours and those windows
+MEMORY_DECODER_FROM_MINUTES = 20.0
 QA_LONG_FROM_MINUTES = 25.0
 
 
@@ -79,12 +84,27 @@ class _Stage:
     def done(self) -> bool:
         return self.elapsed_s >= self.budget_s
 
+    def uncount(self, seconds: float) -> None:
+        """Leave ``seconds`` (spent building memories, not training) out of the budget."""
+        self.prev_s -= seconds
+
     def resume(self, modules: dict[str, torch.nn.Module | torch.optim.Optimizer]) -> None:
         if not self.state_path.exists():
             return
         st = torch.load(self.state_path, weights_only=True)
         for k, m in modules.items():
-            m.load_state_dict(st[k])
+            if isinstance(m, torch.optim.Optimizer):
+                try:
+                    m.load_state_dict(st[k])
+                except ValueError:  # its model gained parameters: the moments start afresh
+                    self.say(f"{self.name}: {k} starts afresh (its parameters changed)")
+                continue
+            res = m.load_state_dict(st[k], strict=False)
+            if res.unexpected_keys:
+                raise RuntimeError(f"{self.state_path}: {k} has no parameters "
+                                   f"{res.unexpected_keys}")  # fmt: skip
+            if res.missing_keys:  # added since the state was saved (e.g. a zero-init branch)
+                self.say(f"{self.name}: {k} keeps its initial {res.missing_keys}")
         self.step, self.prev_s = int(st["step"]), float(st["elapsed_s"])
         self.say(f"{self.name}: resumed at step {self.step} ({self.prev_s / 60:.1f} min done)")
 
@@ -298,6 +318,21 @@ def _build_memory(
     return state, new
 
 
+def _decoder_samples(
+    house: HouseData, encoder, model, rng, count: int, pcfg: PipelineConfig,
+    length: int = SHORT_LEN, size: int = CROP,
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:  # fmt: skip
+    """(memory fp16 (1, C, R, Cc), semantic crop (1, R, Cc), observed (1, R, Cc)) of windows
+    of a house, built with the (frozen) GRU: the decoder phase's inputs."""
+    out = []
+    with torch.no_grad():
+        for t in _short_tours(house, rng, count, length, size):
+            feats, depth, c2w, sem = _window_inputs(house, t, encoder)
+            state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            out.append((state.feature_map().half(), sem[None], state.observed_map()[None]))
+    return out
+
+
 def train_memory(
     data: Path,
     out: Path,
@@ -306,7 +341,13 @@ def train_memory(
     lr: float = 1e-3,
     seed: int = 1,
     pose_noise: str = "none",
+    decoder_from_minutes: float | None = MEMORY_DECODER_FROM_MINUTES,
+    decoder_lr: float = 3e-4,
+    houses_for_cache: int = 12,
 ) -> dict:
+    """GRU + decoder on short tours; from ``decoder_from_minutes`` on (None: never) the GRU
+    is frozen and the decoder alone trains on memories built once, of short tours and of the
+    qa stage's longer windows (a whole tour's memory has had many more updates a cell)."""
     st = _Stage("memory", out, minutes, say)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -320,7 +361,8 @@ def train_memory(
     pcfg = PipelineConfig()
     houses = _houses(data / "train", rng, every=1, observed=False, pose_noise=pose_noise)
     losses: list[float] = []
-    while not st.done():
+    decoder_from_s = None if decoder_from_minutes is None else decoder_from_minutes * 60
+    while not st.done() and (decoder_from_s is None or st.elapsed_s < decoder_from_s):
         house = next(houses)
         for t in _short_tours(house, rng, 10):
             feats, depth, c2w, sem = _window_inputs(house, t, encoder)
@@ -333,33 +375,76 @@ def train_memory(
             loss.backward()
             opt.step()
             losses.append(loss.item())
-            if st.tick(mods, {"loss": losses}, 20):
+            if st.tick(mods, {"loss": losses}, 20) or (
+                decoder_from_s is not None and st.elapsed_s >= decoder_from_s
+            ):
                 break
+    decoder_steps = 0
+    if not st.done():  # the decoder phase
+        st.maybe_save(mods, force=True)
+        model.gru.requires_grad_(False)
+        cache = []
+        drng = np.random.default_rng(seed + 100)
+        t_build = time.perf_counter()
+        for i, f in enumerate(tour_files(data / "train")[:houses_for_cache]):
+            house = load_house(f, observed=False)
+            if pose_noise != "none":
+                house.with_pose_noise(pose_noise, seed + i)
+            cache += _decoder_samples(house, encoder, model, drng, 10, pcfg)
+            for length, size in QA_LONG_WINDOWS:
+                cache += _decoder_samples(house, encoder, model, drng, 1, pcfg, length, size)
+            say(f"memory: decoder phase, memories of house {i + 1}: {len(cache)} windows")
+        st.uncount(time.perf_counter() - t_build)  # the budget counts training only
+        for group in opt.param_groups:
+            group["lr"] = decoder_lr
+        while not st.done():
+            for k in drng.permutation(len(cache)):
+                fmap, sem, obs = cache[k]
+                if drng.random() < 0.5:
+                    fmap, sem, obs = fmap.flip(-1), sem.flip(-1), obs.flip(-1)
+                logits = model.decode(fmap.float())
+                loss = masked_cross_entropy(logits, sem, obs)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                losses.append(loss.item())
+                decoder_steps += 1
+                if st.tick(mods, {"loss": losses}, 20):
+                    break
     st.maybe_save(mods, force=True)
     model.eval()
     model.save_checkpoint(out / "memory.safetensors")
     val = load_house(tour_files(data / "val")[0], observed=False)
     quality = _eval_memory(encoder, model, val, pcfg)
+    quality["long_windows"] = _eval_memory(encoder, model, val, pcfg, 2, 400, 512)
     say(f"memory done: {quality}")
     return {
         "steps": st.step,
         "minutes": round(st.elapsed_s / 60, 1),
+        "decoder_steps": decoder_steps,
+        "decoder_from_minutes": decoder_from_minutes,
         "val": quality,
         "final_loss": float(np.mean(losses[-20:])) if losses else None,
     }
 
 
 @torch.no_grad()
-def _eval_memory(encoder, model, house: HouseData, pcfg: PipelineConfig, n: int = 12) -> dict:
-    """Top-down semantic accuracy / mIoU on the observed cells of val short tours."""
+def _eval_memory(
+    encoder, model, house: HouseData, pcfg: PipelineConfig, n: int = 12,
+    length: int = SHORT_LEN, size: int = CROP,
+) -> dict:  # fmt: skip
+    """Top-down semantic accuracy / mIoU on the observed cells of val windows (by default
+    short tours)."""
     preds, targets = [], []
-    for t in _short_tours(house, np.random.default_rng(7), n):
+    for t in _short_tours(house, np.random.default_rng(7), n, length, size):
         feats, depth, c2w, sem = _window_inputs(house, t, encoder)
         state, _new = _build_memory(model, feats, depth, c2w, house, t, pcfg)
         logits = model.decode(state.feature_map())
         obs = state.observed_map().numpy()
         preds.append(logits.argmax(1)[0].numpy()[obs])
         targets.append(sem.numpy()[obs])
+    if not preds:  # the val tour is shorter than the windows
+        return {}
     return _seg_iou(np.concatenate(preds), np.concatenate(targets))
 
 
@@ -401,8 +486,9 @@ def _qa_heads(
 ) -> dict[str, tuple[torch.nn.Module, QuestionEncoder]]:
     def lingunet(in_channels: int) -> LingUNet:
         # logits at half resolution, upsampled: a quarter of the decoder's cost (docs/models.md)
+        # and the deepest skip's global context (first/last questions compare the whole map)
         return LingUNet(LingUNetConfig(in_channels=in_channels, width=32, head_dim=32,
-                                       prior=prior, out_stride=2))  # fmt: skip
+                                       prior=prior, out_stride=2, global_context=True))  # fmt: skip
 
     return {
         "ours+temporal": (lingunet(mem_dim + n_seg), QuestionEncoder()),

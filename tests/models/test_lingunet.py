@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -83,9 +84,10 @@ def test_masked_cross_entropy_ignores_unobserved_cells() -> None:
                        masked_cross_entropy(other, target, mask))  # fmt: skip
 
 
+@pytest.mark.parametrize("glob", [False, True])
 @pytest.mark.parametrize("bands", ["one", "many"])
 @pytest.mark.parametrize("size", [(32, 32), (37, 29), (9, 50)])
-def test_tap_decoder_equals_the_transposed_convs(size: tuple[int, int], bands: str,
+def test_tap_decoder_equals_the_transposed_convs(size: tuple[int, int], bands: str, glob: bool,
                                                  monkeypatch) -> None:  # fmt: skip
     """test that the inference decoder (folded kernels, per-tap products, four phases, in one
     band of rows or in bands of 4) gives the layers' own logits on even and odd maps, in fp32
@@ -93,16 +95,63 @@ def test_tap_decoder_equals_the_transposed_convs(size: tuple[int, int], bands: s
     if bands == "many":
         monkeypatch.setattr(lingunet, "_BAND_ELEMENTS", 1)
     torch.manual_seed(0)
-    net = LingUNet(LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, out_stride=2))
+    net = LingUNet(LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, out_stride=2,
+                                  global_context=glob))  # fmt: skip
     for p in net.parameters():  # biases matter: make them non-trivial
         p.data.normal_(0, 0.3)
     mem, q = torch.randn(1, 12, *size), torch.randn(3, 16)
+    mem[..., : size[0] // 3, :] = 0  # unobserved rows: the global term ignores them
     with torch.no_grad():
         enc = net.encode(mem)
         ref = net.decode(enc, q, size)
         taps = net.decode(enc, q, size, taps=True)
         assert taps.shape == (3, *size)
         assert torch.allclose(taps, ref, atol=1e-4), (taps - ref).abs().max()
-        half = net.decode([e.bfloat16() for e in enc], q, size, taps=True)
+        half = net.decode([e if e.dtype == torch.bool else e.bfloat16() for e in enc], q, size,
+                          taps=True)  # fmt: skip
     assert half.dtype == torch.float32 and (half - ref).abs().max() < 0.05 * ref.abs().max()
     assert not torch.allclose(taps[0], taps[1])  # each question its own answer
+
+
+GLOBAL = LingUNetConfig(in_channels=12, q_dim=16, width=8, head_dim=8, prior=0.02, out_stride=2,
+                        global_context=True)  # fmt: skip
+
+
+def test_global_context_starts_as_the_plain_lingunet_and_trains_every_parameter() -> None:
+    """test that the zero-initialised global branch leaves the answers of the same weights
+    unchanged, and that once it is non-zero the loss reaches every parameter."""
+    torch.manual_seed(1)
+    plain = LingUNet(replace(GLOBAL, global_context=False))
+    net = LingUNet(GLOBAL)
+    missing = net.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("glob.") for k in missing)
+    mem, q = torch.randn(1, 12, 24, 24), torch.randn(2, 16)
+    with torch.no_grad():
+        assert torch.equal(net.answer_batch(mem, q), plain.answer_batch(mem, q))
+    for p in net.glob.parameters():
+        p.data.normal_(0, 0.3)
+    logits = net(torch.randn(2, 12, 20, 20), torch.randn(2, 16))
+    (sigmoid_focal_loss(logits, (torch.rand(2, 20, 20) < 0.1).float())).backward()
+    assert_all_grads(net)
+
+
+def test_global_context_sees_far_cells_and_ignores_empty_margins() -> None:
+    """test that with the global branch a cell's answer depends on content far outside its
+    receptive field (without it, it does not), and that padding the map with never-observed
+    cells on an 8-cell lattice leaves every answer unchanged (the service's crop)."""
+    torch.manual_seed(2)
+    mem, q = torch.zeros(1, 12, 96, 96), torch.randn(2, 16)
+    mem[..., 32:40, 32:40] = torch.randn(12, 8, 8)  # 32 cells from the border, as the crop
+    far = mem.clone()
+    far[..., 56:64, 56:64] = 3 * torch.randn(12, 8, 8)
+    near = (slice(None), slice(32, 40), slice(32, 40))
+    for glob in (False, True):
+        net = LingUNet(replace(GLOBAL, global_context=glob))
+        for p in net.parameters():
+            p.data.normal_(0, 0.3)
+        with torch.no_grad():
+            a, b = net.answer_batch(mem, q), net.answer_batch(far, q)
+            assert torch.allclose(a[near], b[near]) != glob
+            padded = torch.nn.functional.pad(far, (0, 16, 16, 8))  # 16 rows above, 16 right
+            c = net.answer_batch(padded, q)[:, 16 : 16 + 96, :96]
+            assert torch.allclose(c[near], b[near], atol=1e-5)

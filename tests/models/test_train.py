@@ -1,6 +1,7 @@
 """The training recipe: its pieces, and the whole of it on tiny generated tours."""
 
 import numpy as np
+import torch
 
 from models.train import _class_weights
 
@@ -53,3 +54,49 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
                   long_windows=((40, 120),), long_per_house=1, long_share=1.0)  # fmt: skip
     assert qa["long_windows"] == 1 and qa["long_steps"] >= 1
     assert Pipeline.from_dir(out).lingunet.config.out_stride == 2
+    # the memory stage's decoder phase, resumed from the joint phase: the GRU stays as it was
+    from models.memory import SceneMemoryModel
+    from models.train import train_memory
+
+    before = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
+    done_min = torch.load(out / ".train" / "memory.pt", weights_only=True)["elapsed_s"] / 60
+    mem = train_memory(tmp_path / "data", out, done_min + 0.1, said.append,
+                       decoder_from_minutes=0.0)  # fmt: skip
+    after = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
+    assert mem["decoder_steps"] >= 1 and "long_windows" in mem["val"]
+    pairs = zip(before.parameters(), after.parameters(), strict=True)
+    names = [n for n, _ in before.named_parameters()]
+    same = {n for n, (a, b) in zip(names, pairs, strict=True) if torch.equal(a, b)}
+    assert same == {n for n in names if n.startswith("gru.")}
+
+
+def test_a_resumed_stage_keeps_new_parameters_at_their_initial_values(tmp_path) -> None:
+    """test that a stage saved before a module gained a (zero-initialised) branch resumes into
+    it: the old weights load, the new ones keep their values, the optimiser starts afresh,
+    and a state with parameters the module lacks is refused."""
+    from dataclasses import replace
+
+    import pytest
+
+    from models.lingunet import LingUNet, LingUNetConfig
+    from models.train import _Stage
+
+    cfg = LingUNetConfig(in_channels=4, q_dim=8, width=8, head_dim=8, out_stride=2)
+    old = LingUNet(cfg)
+    opt = torch.optim.Adam(old.parameters())
+    old(torch.randn(1, 4, 16, 16), torch.randn(1, 8)).sum().backward()
+    opt.step()
+    said: list[str] = []
+    st = _Stage("qa", tmp_path, 1.0, said.append)
+    st.step = 7
+    st.maybe_save({"head": old, "opt": opt}, force=True)
+    new = LingUNet(replace(cfg, global_context=True))
+    new_opt = torch.optim.Adam(new.parameters())
+    again = _Stage("qa", tmp_path, 1.0, said.append)
+    again.resume({"head": new, "opt": new_opt})
+    assert again.step == 7 and torch.equal(new.enc[0][0].weight, old.enc[0][0].weight)
+    assert not new.glob[-1].weight.any() and not new_opt.state
+    assert any("starts afresh" in s for s in said) and any("glob." in s for s in said)
+    st.maybe_save({"head": new, "opt": new_opt}, force=True)
+    with pytest.raises(RuntimeError, match="has no parameters"):
+        _Stage("qa", tmp_path, 1.0, said.append).resume({"head": LingUNet(cfg), "opt": opt})
