@@ -289,8 +289,12 @@ class Pipeline:
         if rows.numel() == 0:
             return None
         a, m = 2**self.lingunet.levels, ANSWER_MARGIN_CELLS
-        box = (max(0, (int(rows[0]) - m) // a * a), min(g.rows, int(rows[-1]) + 1 + m),
-               max(0, (int(cols[0]) - m) // a * a), min(g.cols, int(cols[-1]) + 1 + m))  # fmt: skip
+        r0, c0 = max(0, (int(rows[0]) - m) // a * a), max(0, (int(cols[0]) - m) // a * a)
+        # the box's size a multiple of the lattice too (unless it meets the map's edge): the
+        # half-resolution logits are then upsampled by exactly 2, as on the whole map
+        r1 = min(g.rows, r0 + -(-(int(rows[-1]) + 1 + m - r0) // a) * a)
+        c1 = min(g.cols, c0 + -(-(int(cols[-1]) + 1 + m - c0) // a) * a)
+        box = (r0, r1, c0, c1)
         x = self.memory_input(state, box).contiguous(memory_format=torch.channels_last)
         with self._autocast():
             enc = self.lingunet.encode(x)

@@ -107,3 +107,37 @@ def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> Non
         again = pipe._question_embeddings(texts[:2])
     assert torch.allclose(kept, fresh, atol=1e-6) and torch.allclose(again, fresh[:2], atol=1e-6)
     assert len(pipe._q_cache) <= 3
+
+
+@pytest.mark.parametrize("last_row", [76, 77])
+def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int,
+                                                                monkeypatch) -> None:  # fmt: skip
+    """test that, bf16 aside, decoding only the observed box changes no probability, whether
+    the box's raw size is odd or even (the half-resolution logits must be upsampled by exactly 2
+    on both paths; an odd box once moved the answers' edges)."""
+    from dataclasses import replace
+
+    from models.lingunet import LingUNet
+    from models.memory import SceneMemory
+    from models.temporal import TemporalState
+
+    monkeypatch.setattr(Pipeline, "_autocast", lambda self: torch.autocast("cpu", enabled=False))
+    torch.manual_seed(3)
+    pipe = tiny_pipeline()
+    pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, global_context=True))
+    for p in pipe.lingunet.parameters():
+        p.data.normal_(0, 0.3)
+    state = SceneMemory.create(pipe.memory_model.config.mem_dim, MapGeometry(0, 0, 0.02, 200, 200),
+                               pipe.cfg.temporal_bins)  # fmt: skip
+    obs = torch.zeros(200, 200, dtype=torch.bool)
+    obs[40 : last_row + 1, 50:120] = True
+    flat = obs.reshape(-1)
+    state.features[flat] = torch.rand(int(flat.sum()), state.features.shape[1]) * 2 - 1
+    state.observed[flat] = True
+    bits = torch.zeros(200 * 200, pipe.cfg.temporal_bins // 8, dtype=torch.uint8)
+    bits[flat] = torch.randint(1, 255, (int(flat.sum()), bits.shape[1]), dtype=torch.uint8)
+    state.temporal = TemporalState(bits, 2, 100)
+    qs = ["where is my couch?", "where did you first see the bed?"]
+    fast = pipe.answer_many(state, qs)
+    ref = pipe.set_fast(False).answer_many(state, qs)
+    assert torch.allclose(fast, ref, atol=1e-5), (fast - ref).abs().max()
