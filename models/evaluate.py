@@ -162,7 +162,7 @@ def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.T
     logits, feats = pipe.segment_and_encode(frames.rgb, frames.depth_m)
     pipe._grow_for(state, feats, frames)
     proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom)
-    state.record(proj, pipe.memory_model.update(state.features, proj, pipe.cfg.memory_quant))
+    pipe.memory_model.step(state, proj, pipe.cfg.memory_quant, pipe.cfg.height_gate_m)
     return logits, feats
 
 
@@ -319,9 +319,12 @@ def evaluate_tour(
 def _map_input(pipe: Pipeline, state: SceneMemory, temporal: Callable) -> torch.Tensor:
     """`Pipeline.memory_input` with the temporal channels computed once for all methods."""
     x = state.feature_map()  # (1, mem_dim, R, Cc)
+    parts = [x]
     if pipe.cfg.use_temporal:
-        x = torch.cat([x, temporal(pipe.cfg.n_segments)], dim=1)  # (1, mem_dim + S, R, Cc)
-    return x
+        parts.append(temporal(pipe.cfg.n_segments))  # (1, S, R, Cc)
+    if pipe.cfg.semantic_input:
+        parts.append(pipe.memory_model.class_probs(x, state.observed_map()))  # (1, K, R, Cc)
+    return torch.cat(parts, dim=1)
 
 
 def _answer_probs(

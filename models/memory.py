@@ -65,6 +65,9 @@ class SceneMemory:
     features: torch.Tensor
     observed: torch.Tensor
     temporal: TemporalState
+    # (rows*cols,) int32: the highest point seen in each observed cell, in millimetres (the
+    # height gate's reference, `SceneMemoryModel.step`); meaningless where never observed
+    top_mm: torch.Tensor | None = None
     # what the heads derive from this memory, keyed by its version (`Pipeline.answer_many`)
     cache: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -84,7 +87,14 @@ class SceneMemory:
             torch.zeros(n, mem_dim, device=device),
             torch.zeros(n, dtype=torch.bool, device=device),
             TemporalState.empty(n, n_bins, device),
+            torch.zeros(n, dtype=torch.int32, device=device),
         )
+
+    def __post_init__(self) -> None:
+        if self.top_mm is None:  # a memory from before the height gate: nothing known
+            self.top_mm = torch.zeros(
+                self.observed.shape[0], dtype=torch.int32, device=self.observed.device
+            )
 
     @property
     def n_frames(self) -> int:
@@ -122,6 +132,7 @@ class SceneMemory:
         self.features = _regrid(self.features, old, new, -r0, -c0)
         self.observed = _regrid(self.observed, old, new, -r0, -c0)
         self.temporal.bits = _regrid(self.temporal.bits, old, new, -r0, -c0)
+        self.top_mm = _regrid(self.top_mm, old, new, -r0, -c0)
         self.geom = new
         return True
 
@@ -166,9 +177,10 @@ class SceneMemory:
         tensors = {
             "observed_packed": torch.from_numpy(np.packbits(obs.numpy(), bitorder="little")),
             "temporal_bits": self.temporal.bits.cpu()[obs].contiguous(),
+            "top_mm": self.top_mm.cpu()[obs].contiguous(),
         }
         meta = {
-            "format": "sparse-2",
+            "format": "sparse-3",
             "geom": json.dumps(self.geom.to_dict()),
             "temporal_shift": str(self.temporal.shift),
             "n_frames": str(self.temporal.n_frames),
@@ -195,7 +207,7 @@ class SceneMemory:
         t = load_file(str(path))
         geom = MapGeometry(**json.loads(meta["geom"]))
         shift, n_frames = int(meta["temporal_shift"]), int(meta["n_frames"])
-        if meta.get("format") != "sparse-2":  # the first format: dense tensors
+        if meta.get("format") not in ("sparse-2", "sparse-3"):  # the first: dense tensors
             temporal = TemporalState(t["temporal_bits"].to(device), shift, n_frames)
             return cls(geom, t["features"].to(device), t["observed"].to(device), temporal)
         n = geom.rows * geom.cols
@@ -208,7 +220,10 @@ class SceneMemory:
         bits = torch.zeros(n, t["temporal_bits"].shape[1], dtype=torch.uint8)
         bits[observed] = t["temporal_bits"]
         temporal = TemporalState(bits.to(device), shift, n_frames)
-        return cls(geom, features.to(device), observed.to(device), temporal)
+        top = torch.zeros(n, dtype=torch.int32)
+        if "top_mm" in t:  # sparse-3
+            top[observed] = t["top_mm"]
+        return cls(geom, features.to(device), observed.to(device), temporal, top.to(device))
 
 
 @dataclass(frozen=True)
@@ -249,24 +264,62 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         layers.append(nn.Conv2d(cin, cfg.num_classes, 1))
         self.decoder = nn.Sequential(*layers)
 
-    def update(self, features: torch.Tensor, proj: Projection, quant: int = 0) -> torch.Tensor:
+    def step(
+        self, state: SceneMemory, proj: Projection, quant: int = 0, gate_m: float | None = None
+    ) -> torch.Tensor:
+        """`update` ``state`` by ``proj`` and `SceneMemory.record` it: the one way frames enter
+        a memory. Returns the new features (differentiable when grad is enabled)."""
+        new = self.update(state.features, proj, quant, state.observed, state.top_mm, gate_m)
+        state.record(proj, new)
+        return new
+
+    def update(
+        self,
+        features: torch.Tensor,
+        proj: Projection,
+        quant: int = 0,
+        observed: torch.Tensor | None = None,
+        top_mm: torch.Tensor | None = None,
+        gate_m: float | None = None,
+    ) -> torch.Tensor:
         """Run the GRU on each frame's observed cells in frame order.
 
         features: (n_cells, mem_dim) memory; proj: a `Projection` of ``feat_dim`` features;
         quant: > 0 snaps each new state to multiples of 1 / quant (GRU states lie in (-1, 1),
         so 127 is exactly int8: `SceneMemory.save` then stores 1 byte a channel, losslessly).
-        Returns the new (n_cells, mem_dim) memory; unobserved cells unchanged. Out of place
-        (differentiable) when grad is enabled, in place otherwise.
+        observed, top_mm: the memory's (n_cells,) observed mask (read) and highest points in
+        mm (updated in place, frame by frame; both or neither); with ``gate_m`` a cell already
+        observed is updated only by a point at most ``gate_m`` below the highest it has seen
+        (the map is of top surfaces, as the ground truth's: the floor seen under a table's
+        edge does not overwrite the table). Returns the new (n_cells, mem_dim) memory;
+        unobserved cells unchanged. Out of place (differentiable) when grad is enabled, in
+        place otherwise.
         """
+        if gate_m is not None and (observed is None or top_mm is None):
+            raise ValueError("the height gate needs the memory's observed mask and top_mm")
         bounds = proj.frame_bounds().tolist()
         inplace = not torch.is_grad_enabled()
         x_all = proj.feats.to(features.dtype)
+        height_mm = None
+        if top_mm is not None:
+            height_mm = torch.round(proj.height_m * 1000.0).to(torch.int32)
+            seen = observed.clone()
         for i in range(proj.n_frames):
             lo, hi = bounds[i], bounds[i + 1]
             if lo == hi:
                 continue
-            cells = proj.cell[lo:hi]
-            h = self.gru(x_all[lo:hi], features[cells])  # (n, mem_dim)
+            cells, x = proj.cell[lo:hi], x_all[lo:hi]
+            if height_mm is not None:
+                hm, old, was = height_mm[lo:hi], top_mm[cells], seen[cells]
+                top_mm[cells] = torch.where(was, torch.maximum(old, hm), hm)
+                seen[cells] = True
+                if gate_m is not None:
+                    keep = ~was | (hm >= old - round(gate_m * 1000.0))
+                    if not bool(keep.all()):
+                        cells, x = cells[keep], x[keep]
+                        if cells.numel() == 0:
+                            continue
+            h = self.gru(x, features[cells])  # (n, mem_dim)
             if quant:
                 h = torch.round(h * quant) / quant
             if inplace:
@@ -278,3 +331,11 @@ class SceneMemoryModel(nn.Module, Checkpointable):
     def decode(self, memory_map: torch.Tensor) -> torch.Tensor:
         """memory_map: (B, mem_dim, H, W) -> top-down class logits (B, num_classes, H, W)."""
         return self.decoder(memory_map)
+
+    def class_probs(self, memory_map: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+        """The decoded map as the LingUNet's semantic input: (B, num_classes, H, W) softmax
+        probabilities, zero on unobserved cells (``observed``: (B, H, W) or (H, W) bool), so a
+        crop holding every observed cell with a margin of at least the decoder's reach (4
+        cells) gives the whole map's values."""
+        probs = torch.softmax(self.decoder(memory_map).float(), dim=1)
+        return probs * observed.reshape(-1, 1, *observed.shape[-2:]).to(probs.dtype)

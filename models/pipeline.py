@@ -72,6 +72,17 @@ class PipelineConfig:
     encode_batch: int = 8
     memory_quant: int = 127  # GRU states on the int8 grid: 1 byte a channel on disk, exactly
     answer_threshold: float = 0.5  # calibrated on val by `emqa train` (the qa stage)
+    # a cell's memory is updated only by points at most this far below the highest it has
+    # seen (`SceneMemoryModel.update`); None: by every point (SMNet)
+    height_gate_m: float | None = None
+    # the LingUNet also reads the memory decoder's class probabilities (after the memory and
+    # temporal channels; `SceneMemoryModel.class_probs`)
+    semantic_input: bool = False
+
+    def head_channels(self, mem_dim: int, num_classes: int) -> int:
+        """The LingUNet's input channels: memory [+ temporal] [+ classes]."""
+        return (mem_dim + (self.n_segments if self.use_temporal else 0)
+                + (num_classes if self.semantic_input else 0))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -140,7 +151,7 @@ class Pipeline:
         if encoder.config.feat_dim != mem.feat_dim:
             raise ValueError(f"encoder gives {encoder.config.feat_dim}-d features, memory takes "
                              f"{mem.feat_dim}")  # fmt: skip
-        want = mem.mem_dim + (cfg.n_segments if cfg.use_temporal else 0)
+        want = cfg.head_channels(mem.mem_dim, mem.num_classes)
         if lingunet.config.in_channels != want:
             raise ValueError(f"lingunet takes {lingunet.config.in_channels} channels, memory "
                              f"gives {want}")  # fmt: skip
@@ -182,7 +193,7 @@ class Pipeline:
         torch.manual_seed(seed)
         enc = RGBDEncoder(encoder_cfg or EncoderConfig())
         mcfg = memory_cfg or MemoryConfig(feat_dim=enc.config.feat_dim)
-        in_ch = mcfg.mem_dim + (cfg.n_segments if cfg.use_temporal else 0)
+        in_ch = cfg.head_channels(mcfg.mem_dim, mcfg.num_classes)
         lcfg = LingUNetConfig(in_channels=in_ch, width=lingunet_width, head_dim=lingunet_width)
         return cls(enc, SceneMemoryModel(mcfg), LingUNet(lcfg), QuestionEncoder(), cfg)
 
@@ -257,23 +268,27 @@ class Pipeline:
             feats = self.encode(part.rgb, part.depth_m)  # (b, feat_dim, h, w)
             self._grow_for(state, feats, part)
             proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom)
-            new = self.memory_model.update(state.features, proj, self.cfg.memory_quant)
-            state.record(proj, new)
+            self.memory_model.step(state, proj, self.cfg.memory_quant, self.cfg.height_gate_m)
         return state
 
     def memory_input(
         self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
     ) -> torch.Tensor:
-        """(1, mem_dim [+ n_segments], rows, cols): the LingUNet's input (``box = (r0, r1,
-        c0, c1)``: those rows and columns only)."""
+        """(1, mem_dim [+ n_segments] [+ classes], rows, cols): the LingUNet's input (``box =
+        (r0, r1, c0, c1)``: those rows and columns only)."""
         if state.geom.rows == 0 or state.geom.cols == 0:
             raise ValueError("the memory is empty: no frame has been added")
         x = state.feature_map()
+        obs = state.observed_map()
         if box is not None:
             x = x[..., box[0] : box[1], box[2] : box[3]]
+            obs = obs[box[0] : box[1], box[2] : box[3]]
+        parts = [x]
         if self.cfg.use_temporal:
-            x = torch.cat([x, state.temporal_map(self.cfg.n_segments, box)], dim=1)
-        return x
+            parts.append(state.temporal_map(self.cfg.n_segments, box))
+        if self.cfg.semantic_input:
+            parts.append(self.memory_model.class_probs(x, obs))
+        return torch.cat(parts, dim=1) if len(parts) > 1 else x
 
     def _answer_encoding(self, state: SceneMemory):
         """(box, LingUNet encoder levels, observed crop) for this version of the memory,

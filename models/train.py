@@ -62,6 +62,8 @@ QA_LONG_WINDOWS = ((100, 320), (200, 400), (400, 512))
 # the memory stage's second phase: the GRU frozen, its decoder on short tours and those windows
 MEMORY_DECODER_FROM_MINUTES = 20.0
 QA_LONG_FROM_MINUTES = 25.0
+# the memories' height gate (`PipelineConfig.height_gate_m`), written into pipeline.json
+HEIGHT_GATE_M = 0.05
 
 
 class _Stage:
@@ -99,7 +101,7 @@ class _Stage:
                 except ValueError:  # its model gained parameters: the moments start afresh
                     self.say(f"{self.name}: {k} starts afresh (its parameters changed)")
                 continue
-            res = m.load_state_dict(st[k], strict=False)
+            res = m.load_state_dict(_grow_into(m, st[k], k, self.say), strict=False)
             if res.unexpected_keys:
                 raise RuntimeError(f"{self.state_path}: {k} has no parameters "
                                    f"{res.unexpected_keys}")  # fmt: skip
@@ -129,6 +131,28 @@ class _Stage:
         tmp = self.state_path.with_suffix(".tmp")
         torch.save(st, tmp)
         tmp.replace(self.state_path)
+
+
+def _grow_into(
+    module: torch.nn.Module, saved: dict[str, torch.Tensor], name: str, say: Callable[[str], None]
+) -> dict[str, torch.Tensor]:
+    """``saved`` with each tensor that is smaller than the module's along one dimension (a layer
+    that gained input channels, appended last) padded to the module's size with zeros: the
+    grown module starts as the saved one computed, and its new inputs start unused."""
+    own = module.state_dict()
+    out = dict(saved)
+    for key, t in saved.items():
+        cur = own.get(key)
+        if cur is None or cur.shape == t.shape:
+            continue
+        diff = [d for d in range(t.dim()) if t.shape[d] != cur.shape[d]]
+        if t.dim() != cur.dim() or len(diff) != 1 or t.shape[diff[0]] > cur.shape[diff[0]]:
+            raise RuntimeError(f"{name}.{key}: saved {tuple(t.shape)}, now {tuple(cur.shape)}")
+        grown = torch.zeros_like(cur)
+        grown.narrow(diff[0], 0, t.shape[diff[0]]).copy_(t)
+        out[key] = grown
+        say(f"{name}.{key} grew from {tuple(t.shape)} to {tuple(cur.shape)} (new part zero)")
+    return out
 
 
 def _houses(
@@ -313,8 +337,7 @@ def _build_memory(
     h, w = feats.shape[-2:]
     proj = project(feats, depth, house.intr.scaled(w, h), c2w, t.geom, pcfg.max_depth_m,
                    pcfg.max_above_camera_m)  # fmt: skip
-    new = model.update(state.features, proj)
-    state.record(proj, new)
+    new = model.step(state, proj, gate_m=pcfg.height_gate_m)
     return state, new
 
 
@@ -358,7 +381,7 @@ def train_memory(
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     mods = {"model": model, "opt": opt}
     st.resume(mods)
-    pcfg = PipelineConfig()
+    pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M)
     houses = _houses(data / "train", rng, every=1, observed=False, pose_noise=pose_noise)
     losses: list[float] = []
     decoder_from_s = None if decoder_from_minutes is None else decoder_from_minutes * 60
@@ -455,8 +478,9 @@ def _qa_samples(
     house: HouseData, encoder, model, rng, count: int, pcfg: PipelineConfig,
     length: int = SHORT_LEN, size: int = CROP,
 ) -> list:  # fmt: skip
-    """(memory fp16 (1, C, R, Cc), temporal uint8 (1, S, R, Cc), questions, targets (Q, R, Cc))
-    for windows of a house (``length`` steps, ``size``-cell crops) that ask something."""
+    """(memory fp16 (1, C, R, Cc), temporal uint8 (1, S, R, Cc), class probabilities fp16
+    (1, K, R, Cc), questions, targets (Q, R, Cc)) for windows of a house (``length`` steps,
+    ``size``-cell crops) that ask something."""
     out = []
     with torch.no_grad():
         for t in _short_tours(house, rng, count, length, size):
@@ -474,6 +498,7 @@ def _qa_samples(
                 (
                     state.feature_map().half(),
                     state.temporal_map(pcfg.n_segments).to(torch.uint8),
+                    model.class_probs(state.feature_map(), state.observed_map()).half(),
                     [q["question"] for q in t.questions],
                     torch.from_numpy(targets),
                 )
@@ -482,8 +507,10 @@ def _qa_samples(
 
 
 def _qa_heads(
-    mem_dim: int, n_seg: int, prior: float
+    mem_dim: int, n_seg: int, prior: float, n_classes: int = 0
 ) -> dict[str, tuple[torch.nn.Module, QuestionEncoder]]:
+    """n_classes: the decoded map's class channels the Ours heads also read (0: none)."""
+
     def lingunet(in_channels: int) -> LingUNet:
         # logits at half resolution, upsampled: a quarter of the decoder's cost (docs/models.md)
         # and the deepest skip's global context (first/last questions compare the whole map)
@@ -491,8 +518,8 @@ def _qa_heads(
                                        prior=prior, out_stride=2, global_context=True))  # fmt: skip
 
     return {
-        "ours+temporal": (lingunet(mem_dim + n_seg), QuestionEncoder()),
-        "ours": (lingunet(mem_dim), QuestionEncoder()),
+        "ours+temporal": (lingunet(mem_dim + n_seg + n_classes), QuestionEncoder()),
+        "ours": (lingunet(mem_dim + n_classes), QuestionEncoder()),
         "langonly": (LangOnly(LangOnlyConfig(n_segments=n_seg, prior=prior)), QuestionEncoder()),
     }
 
@@ -511,10 +538,14 @@ def _optimise_heads(
     return opts, mods
 
 
-def _head_input(name: str, mem: torch.Tensor, temporal: torch.Tensor) -> torch.Tensor:
-    if name == "ours+temporal":
-        return torch.cat([mem.float(), temporal.float()], dim=1)
-    return mem.float() if name == "ours" else temporal.float()
+def _head_input(
+    name: str, mem: torch.Tensor, temporal: torch.Tensor, sem: torch.Tensor, semantic: bool
+) -> torch.Tensor:
+    """A head's input in `Pipeline.memory_input`'s channel order."""
+    if name == "langonly":
+        return temporal.float()
+    parts = [mem.float()] + ([temporal.float()] if name == "ours+temporal" else [])
+    return torch.cat(parts + ([sem.float()] if semantic else []), dim=1)
 
 
 def train_qa(
@@ -533,16 +564,19 @@ def train_qa(
     long_windows: tuple[tuple[int, int], ...] = QA_LONG_WINDOWS,
     long_per_house: int = 2,
     long_share: float = 0.75,
+    semantic_input: bool = True,
 ) -> dict:
-    """LingUNet heads on the short tours' questions; from ``long_from_minutes`` of the budget
-    on (None: never), ``long_share`` of the steps on longer windows (``long_windows``: (steps, crop
-    cells) pairs, ``long_per_house`` of each per house), whose maps, distractors and time
-    segments look more like a whole tour's; the rest stay on short tours."""
+    """LingUNet heads on the short tours' questions (``semantic_input``: the Ours heads also
+    read the memory decoder's class probabilities, `PipelineConfig.semantic_input`); from
+    ``long_from_minutes`` of the budget on (None: never), ``long_share`` of the steps on longer
+    windows (``long_windows``: (steps, crop cells) pairs, ``long_per_house`` of each per house),
+    whose maps, distractors and time segments look more like a whole tour's; the rest stay on
+    short tours."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     model = SceneMemoryModel.from_checkpoint(out / "memory.safetensors").eval()
-    pcfg = PipelineConfig()
+    pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M, semantic_input=semantic_input)
     files = tour_files(data / "train")[:houses_for_cache]
     cache: list = []
     long_cache: list = []
@@ -561,8 +595,9 @@ def train_qa(
                       np.random.default_rng(9), 16, pcfg)  # fmt: skip
     # the budget counts training only, not the memories computed above
     st = _Stage("qa", out, minutes, say)
-    pos = sum(float(s[3].float().mean()) for s in cache) / max(len(cache), 1)
-    heads = _qa_heads(model.config.mem_dim, pcfg.n_segments, max(pos, 1e-4))
+    pos = sum(float(s[4].float().mean()) for s in cache) / max(len(cache), 1)
+    n_classes = model.config.num_classes if semantic_input else 0
+    heads = _qa_heads(model.config.mem_dim, pcfg.n_segments, max(pos, 1e-4), n_classes)
     opts, mods = _optimise_heads(heads, lr, weight_decay)
     st.resume(mods)
     losses: dict[str, list[float]] = {n: [] for n in heads}
@@ -570,17 +605,19 @@ def train_qa(
     long_from_s = None if long_from_minutes is None or not long_cache else long_from_minutes * 60
     while not st.done():
         for k in rng.permutation(len(cache)):
-            mem, temporal, texts, targets = cache[k]
+            mem, temporal, sem, texts, targets = cache[k]
             if (long_from_s is not None and st.elapsed_s >= long_from_s
                     and rng.random() < long_share):  # fmt: skip
-                mem, temporal, texts, targets = long_cache[int(rng.integers(len(long_cache)))]
+                mem, temporal, sem, texts, targets = long_cache[int(rng.integers(len(long_cache)))]
                 long_steps += 1
             if rng.random() < 0.5:  # mirror the map (questions do not depend on handedness)
-                mem, temporal, targets = mem.flip(-1), temporal.flip(-1), targets.flip(-1)
+                mem, temporal, sem = mem.flip(-1), temporal.flip(-1), sem.flip(-1)
+                targets = targets.flip(-1)
             for name, (head, qenc) in heads.items():
                 q = qenc.encode_texts(texts)  # (Q, q_dim)
+                x = _head_input(name, mem, temporal, sem, semantic_input)
                 with _autocast():
-                    logits = head.answer_batch(_head_input(name, mem, temporal), q)
+                    logits = head.answer_batch(x, q)
                 loss = sigmoid_focal_loss(logits.float(), targets.float(), gamma=2.0)
                 (loss / accumulate).backward()
                 losses[name].append(loss.item())
@@ -596,9 +633,9 @@ def train_qa(
         qenc.eval()
         ious: dict[float, list[float]] = {t: [] for t in CALIBRATION_THRESHOLDS}
         with torch.no_grad():
-            for mem, temporal, texts, targets in val:
-                probs = torch.sigmoid(head.answer_batch(_head_input(name, mem, temporal),
-                                                        qenc.encode_texts(texts)))  # fmt: skip
+            for mem, temporal, sem, texts, targets in val:
+                x = _head_input(name, mem, temporal, sem, semantic_input)
+                probs = torch.sigmoid(head.answer_batch(x, qenc.encode_texts(texts)))
                 for thr, scores in ious.items():
                     for p, t in zip(probs >= thr, targets, strict=True):
                         scores.append(mask_scores(p.numpy(), t.numpy()).iou)

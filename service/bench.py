@@ -109,7 +109,9 @@ def ingest_in_process(
             pipe._grow_for(state, feats, f)
             proj = pipe.project(feats, f.depth_m, f.intr, f.c2w, state.geom)
             t3 = time.perf_counter()
-            new = pipe.memory_model.update(state.features, proj, quant)
+            new = pipe.memory_model.update(
+                state.features, proj, quant, state.observed, state.top_mm, pipe.cfg.height_gate_m
+            )
             t4 = time.perf_counter()
             state.record(proj, new)
             t5 = time.perf_counter()

@@ -197,6 +197,25 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_ceilings(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from models.ceilings import format_ceilings, summarise, tour_ceilings
+    from models.evaluate import tour_files
+
+    with tempfile.TemporaryDirectory(prefix="emqa-ceilings-") as tmp:
+        cache = Path(args.cache) if args.cache else Path(tmp)
+        tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
+                           progress=_Progresses())  # fmt: skip
+        summary = summarise([tour_ceilings(t) for t in tours])
+    print(format_ceilings(summary))
+    if args.json:
+        out = {"houses": args.houses, "split": args.split, "seed_base": args.seed_base,
+               "max_frames": args.max_frames, "ceilings": summary}  # fmt: skip
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -554,6 +573,15 @@ def _parser() -> argparse.ArgumentParser:
         help="none | independent:K | drift[:K]: noisy poses build the memory",
     )
     ev.set_defaults(func=_cmd_eval)
+
+    ce = sub.add_parser("ceilings", help="what perfect semantics would score (models/ceilings.py)")
+    ce.add_argument("--split", choices=("train", "val", "test"), default="test")
+    ce.add_argument("--houses", type=int, required=True)
+    ce.add_argument("--seed-base", type=int, default=1000)
+    ce.add_argument("--max-frames", type=int, default=None, help="cut each tour here")
+    ce.add_argument("--cache", default=None, help="keep / reuse the tours here (default: temp)")
+    ce.add_argument("--json", default=None, help="also write the result here")
+    ce.set_defaults(func=_cmd_ceilings)
 
     cal = sub.add_parser("calibrate", help="answer thresholds from whole val tours")
     cal.add_argument("--split", choices=("train", "val", "test"), default="val")

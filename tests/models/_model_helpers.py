@@ -54,10 +54,9 @@ def random_frames(n: int, seed: int = 0, h: int = 24, w: int = 32) -> Frames:
     )
 
 
-def tiny_pipeline(use_temporal: bool = True) -> Pipeline:
-    return Pipeline.random_init(
-        TINY_ENCODER, TINY_MEMORY, lingunet_width=8, cfg=PipelineConfig(use_temporal=use_temporal)
-    )
+def tiny_pipeline(use_temporal: bool = True, semantic_input: bool = False) -> Pipeline:
+    cfg = PipelineConfig(use_temporal=use_temporal, semantic_input=semantic_input)
+    return Pipeline.random_init(TINY_ENCODER, TINY_MEMORY, lingunet_width=8, cfg=cfg)
 
 
 def assert_all_grads(module: nn.Module) -> None:

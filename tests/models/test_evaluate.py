@@ -238,3 +238,41 @@ def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, 
     assert json.loads((tmp_path / "thresholds.json").read_text()) == {"Ours+temporal": 0.7,
                                                                       "Ours": 0.6}  # fmt: skip
     assert json.loads((tmp_path / "pipeline.json").read_text())["answer_threshold"] == 0.7
+
+
+def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny_tour) -> None:
+    """test that `emqa ceilings` scores the ground-truth map's category cells as computed here,
+    and that its latest-frame projection of the true pixel classes equals EgoSemSegMap fed
+    one-hot true classes, at full and at half resolution."""
+    import torch.nn.functional as F
+
+    from models.baselines import EgoSemSegMap
+    from models.ceilings import _class_lut, summarise, tour_ceilings
+    from storage.conventions import NUM_CLASSES, category_id
+
+    got = tour_ceilings(tiny_tour, strides=(1, 2))
+    gt = read_ground_truth(tiny_tour)
+    obs = gt.observed_map.astype(bool)
+    lut = _class_lut(gt.instances)
+    maps = {s: EgoSemSegMap(gt.geom) for s in (1, 2)}
+    for f in read_frames(tiny_tour):
+        labels = torch.from_numpy(lut[f.instances.astype(np.int64)])
+        depth = torch.from_numpy(f.depth_m)[None, None]
+        c2w = torch.from_numpy(f.c2w)[None]
+        for s, m in maps.items():
+            onehot = F.one_hot(labels[::s, ::s], NUM_CLASSES).permute(2, 0, 1)[None].float()
+            m.update(onehot, depth, f.intr, c2w)
+    want: dict[str, dict[str, list[float]]] = {"gt-category": {}, "latest@1": {}, "latest@2": {}}
+    for q in gt.questions:
+        truth = np.isin(gt.instance_map, q["answer_instances"]) & obs
+        pred = (gt.semantic_map == category_id(q["category"])) & obs
+        want["gt-category"].setdefault(q["type"], []).append(mask_scores(pred, truth, obs).iou)
+        for s, m in maps.items():
+            p = m.answer(q["category"]).numpy() & obs
+            want[f"latest@{s}"].setdefault(q["type"], []).append(mask_scores(p, truth, obs).iou)
+    assert gt.questions and got["gt-category"] == want["gt-category"]
+    assert got["projected-latest@1"] == want["latest@1"]
+    assert got["projected-latest@2"] == want["latest@2"]
+    summary = summarise([got])
+    assert summary["gt-category"]["questions"] == len(gt.questions)
+    assert all(0.0 <= r["iou"] <= 1.0 for r in summary.values())

@@ -7,7 +7,7 @@ import torch
 
 from models.losses import masked_cross_entropy
 from models.memory import SceneMemory, SceneMemoryModel
-from models.projection import project
+from models.projection import Projection, project
 from storage.conventions import MapGeometry
 from tests.models._model_helpers import TINY_MEMORY, assert_all_grads, random_frames, tiny_pipeline
 
@@ -77,8 +77,9 @@ def test_saved_memory_reloads_bit_identically_with_identical_answers(tmp_path, q
     back = SceneMemory.load(tmp_path / "m.safetensors")
     assert back.geom == state.geom and back.n_frames == state.n_frames
     assert back.temporal.shift == state.temporal.shift
-    for a, b in [(state.features, back.features), (state.observed, back.observed),
-                 (state.temporal.bits, back.temporal.bits)]:  # fmt: skip
+    pairs = [(state.features, back.features), (state.observed, back.observed),
+             (state.temporal.bits, back.temporal.bits), (state.top_mm, back.top_mm)]  # fmt: skip
+    for a, b in pairs:
         assert a.dtype == b.dtype and torch.equal(a, b)
     q = "where did you last see the couch?"
     assert torch.equal(pipe.answer(state, q), pipe.answer(back, q))
@@ -120,14 +121,81 @@ def test_empty_memory_grows_on_the_block_lattice() -> None:
 
 def test_int8_memory_file_is_small_and_refuses_off_grid_features(tmp_path) -> None:
     """test that the int8 file holds about a byte a channel per observed cell (plus the time
-    bins), and that a memory off the 1/127 grid is not silently rounded."""
+    bins and the 4-byte height), and that a memory off the 1/127 grid is not silently rounded."""
     pipe = tiny_pipeline()
     state = pipe.update_memory(pipe.new_state(), random_frames(4, seed=6))
     path = tmp_path / "m.safetensors"
     state.save(path, quant=127)
     n_obs, c = int(state.observed.sum()), state.features.shape[1]
-    per_cell = state.temporal.bits.shape[1] + c
+    per_cell = state.temporal.bits.shape[1] + c + 4
     assert path.stat().st_size < n_obs * per_cell + state.observed.numel() / 8 + 4096
     state.features[state.observed.nonzero()[0]] += 1e-3  # off the grid
     with pytest.raises(ValueError, match="grid"):
         state.save(path, quant=127)
+
+
+def _proj(frames: list[tuple[list[int], list[float]]], dim: int = 8) -> Projection:
+    """A projection of hand-made frames: per frame (cells, heights in metres)."""
+    frame = torch.cat(
+        [torch.full((len(c),), i, dtype=torch.int64) for i, (c, _) in enumerate(frames)]
+    )
+    cell = torch.cat([torch.tensor(c, dtype=torch.int64) for c, _ in frames])
+    height = torch.cat([torch.tensor(h, dtype=torch.float64) for _, h in frames])
+    feats = torch.randn(len(cell), dim, generator=torch.Generator().manual_seed(1))
+    return Projection(frame, cell, feats, height, torch.zeros_like(cell), len(frames))
+
+
+@pytest.mark.parametrize("gate", [None, 0.05])
+def test_the_height_gate_keeps_a_cells_top_surface(gate) -> None:
+    """test that with the gate a cell's memory is not updated by a point more than gate_m below
+    the highest it has seen (the floor seen under a table's edge), that points within it and
+    first sightings still update, that the highest point is kept in mm, and that without the
+    gate every point updates."""
+    model = SceneMemoryModel(TINY_MEMORY)
+    state = SceneMemory.create(8, MapGeometry(0, 0, 0.02, 2, 3))
+    with torch.no_grad():
+        model.step(state, _proj([([1, 2], [1.0, 1.0])]), gate_m=gate)
+        before = state.features.clone()
+        model.step(state, _proj([([1, 2, 3], [0.9, 0.98, 0.2])]), gate_m=gate)
+    changed = (state.features != before).any(1)
+    assert changed.tolist() == [False, gate is None, True, True, False, False]
+    assert state.top_mm[1:4].tolist() == [1000, 1000, 200]
+    assert state.observed.tolist() == [False, True, True, True, False, False]
+
+
+def test_the_gated_memory_of_a_whole_tour_equals_frame_by_frame_and_survives_a_reload(
+    tmp_path,
+) -> None:
+    """test that with the height gate a tour in one call equals one-frame calls, and that a
+    memory saved and reloaded mid-tour goes on exactly as the one kept in memory (the gate's
+    heights are saved with it)."""
+    pipe = tiny_pipeline()
+    pipe.cfg = dataclasses.replace(pipe.cfg, height_gate_m=0.05)
+    fr = random_frames(6, seed=5)
+    one = pipe.update_memory(pipe.new_state(), fr)
+    steps = pipe.new_state()
+    for i in range(3):
+        pipe.update_memory(steps, fr.slice(i, i + 1))
+    steps.save(tmp_path / "m.safetensors", quant=127)
+    back = SceneMemory.load(tmp_path / "m.safetensors")
+    for i in range(3, 6):
+        pipe.update_memory(steps, fr.slice(i, i + 1))
+        pipe.update_memory(back, fr.slice(i, i + 1))
+    assert torch.equal(one.observed, steps.observed) and torch.equal(one.top_mm, steps.top_mm)
+    assert torch.allclose(one.features, steps.features, atol=1e-5)
+    assert torch.equal(steps.features, back.features) and torch.equal(steps.top_mm, back.top_mm)
+
+
+def test_class_probs_are_zero_off_the_observed_cells_and_a_crop_gives_the_whole_maps() -> None:
+    """test that the semantic input is a distribution on observed cells, zero elsewhere, and that
+    a crop of the observed cells with a 4-cell margin gives the whole map's values."""
+    model = SceneMemoryModel(dataclasses.replace(TINY_MEMORY, batch_norm=False)).eval()
+    obs = torch.zeros(40, 50, dtype=torch.bool)
+    obs[10:25, 12:30] = True
+    x = torch.randn(1, 8, 40, 50) * obs
+    with torch.no_grad():
+        p = model.class_probs(x, obs)
+        crop = model.class_probs(x[..., 6:29, 8:34], obs[6:29, 8:34])
+    assert torch.allclose(p.sum(1)[0][obs], torch.ones(int(obs.sum())))
+    assert torch.equal(p[0][:, ~obs], torch.zeros(13, int((~obs).sum())))
+    assert torch.allclose(crop, p[..., 6:29, 8:34], atol=1e-6)

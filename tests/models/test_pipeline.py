@@ -109,12 +109,13 @@ def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> Non
     assert len(pipe._q_cache) <= 3
 
 
-@pytest.mark.parametrize("last_row", [76, 77])
-def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int,
+@pytest.mark.parametrize(("last_row", "semantic"), [(76, False), (77, False), (77, True)])
+def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, semantic: bool,
                                                                 monkeypatch) -> None:  # fmt: skip
     """test that, bf16 aside, decoding only the observed box changes no probability, whether
     the box's raw size is odd or even (the half-resolution logits must be upsampled by exactly 2
-    on both paths; an odd box once moved the answers' edges)."""
+    on both paths; an odd box once moved the answers' edges), also with the decoded classes as
+    input (decoded on the box, they must equal the whole map's)."""
     from dataclasses import replace
 
     from models.lingunet import LingUNet
@@ -123,7 +124,8 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int,
 
     monkeypatch.setattr(Pipeline, "_autocast", lambda self: torch.autocast("cpu", enabled=False))
     torch.manual_seed(3)
-    pipe = tiny_pipeline()
+    pipe = tiny_pipeline(semantic_input=semantic)
+    assert pipe.lingunet.config.in_channels == 8 + 20 + (13 if semantic else 0)
     pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, global_context=True))
     for p in pipe.lingunet.parameters():
         p.data.normal_(0, 0.3)

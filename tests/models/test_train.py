@@ -100,3 +100,31 @@ def test_a_resumed_stage_keeps_new_parameters_at_their_initial_values(tmp_path) 
     st.maybe_save({"head": new, "opt": new_opt}, force=True)
     with pytest.raises(RuntimeError, match="has no parameters"):
         _Stage("qa", tmp_path, 1.0, said.append).resume({"head": LingUNet(cfg), "opt": opt})
+
+
+def test_a_resumed_head_that_gained_input_channels_answers_as_before(tmp_path) -> None:
+    """test that a LingUNet saved with 4 input channels resumes into one with 6 (the decoded
+    classes appended): the old kernels fill the first channels, the new ones start at zero, so
+    the grown head's answers do not depend on the new channels until it trains; a saved tensor
+    larger than the module's is refused."""
+    from dataclasses import replace
+
+    import pytest
+
+    from models.lingunet import LingUNet, LingUNetConfig
+    from models.train import _Stage
+
+    cfg = LingUNetConfig(in_channels=4, q_dim=8, width=8, head_dim=8, out_stride=2)
+    old = LingUNet(cfg).eval()
+    said: list[str] = []
+    _Stage("qa", tmp_path, 1.0, said.append).maybe_save({"head": old}, force=True)
+    new = LingUNet(replace(cfg, in_channels=6)).eval()
+    _Stage("qa", tmp_path, 1.0, said.append).resume({"head": new})
+    assert any("grew from (8, 4, 3, 3) to (8, 6, 3, 3)" in s for s in said), said
+    x, q = torch.randn(1, 4, 16, 16), torch.randn(1, 8)
+    extra = torch.randn(1, 2, 16, 16)
+    with torch.no_grad():
+        assert torch.equal(new(torch.cat([x, extra], 1), q), old(x, q))
+    _Stage("qa", tmp_path, 1.0, said.append).maybe_save({"head": new}, force=True)
+    with pytest.raises(RuntimeError, match="saved"):
+        _Stage("qa", tmp_path, 1.0, said.append).resume({"head": LingUNet(cfg)})
