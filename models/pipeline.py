@@ -286,8 +286,9 @@ class Pipeline:
         parts = [x]
         if self.cfg.use_temporal:
             parts.append(state.temporal_map(self.cfg.n_segments, box))
-        if self.cfg.semantic_input:
-            parts.append(self.memory_model.class_probs(x, obs))
+        if self.cfg.semantic_input:  # bf16 on the fast path, as the LingUNet after it
+            with self._autocast():
+                parts.append(self.memory_model.class_probs(x, obs))
         return torch.cat(parts, dim=1) if len(parts) > 1 else x
 
     def _answer_encoding(self, state: SceneMemory):

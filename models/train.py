@@ -96,9 +96,15 @@ class _Stage:
         st = torch.load(self.state_path, weights_only=True)
         for k, m in modules.items():
             if isinstance(m, torch.optim.Optimizer):
+                fresh = m.state_dict()
                 try:
                     m.load_state_dict(st[k])
-                except ValueError:  # its model gained parameters: the moments start afresh
+                    ok = all(v.shape == p.shape for g in m.param_groups for p in g["params"]
+                             for v in m.state.get(p, {}).values() if v.dim())  # fmt: skip
+                except ValueError:
+                    ok = False
+                if not ok:  # its model gained parameters or grew: the moments start afresh
+                    m.load_state_dict(fresh)
                     self.say(f"{self.name}: {k} starts afresh (its parameters changed)")
                 continue
             res = m.load_state_dict(_grow_into(m, st[k], k, self.say), strict=False)

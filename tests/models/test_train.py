@@ -116,15 +116,22 @@ def test_a_resumed_head_that_gained_input_channels_answers_as_before(tmp_path) -
 
     cfg = LingUNetConfig(in_channels=4, q_dim=8, width=8, head_dim=8, out_stride=2)
     old = LingUNet(cfg).eval()
-    said: list[str] = []
-    _Stage("qa", tmp_path, 1.0, said.append).maybe_save({"head": old}, force=True)
-    new = LingUNet(replace(cfg, in_channels=6)).eval()
-    _Stage("qa", tmp_path, 1.0, said.append).resume({"head": new})
-    assert any("grew from (8, 4, 3, 3) to (8, 6, 3, 3)" in s for s in said), said
+    opt = torch.optim.Adam(old.parameters())
     x, q = torch.randn(1, 4, 16, 16), torch.randn(1, 8)
+    old(x, q).sum().backward()
+    opt.step()
+    said: list[str] = []
+    _Stage("qa", tmp_path, 1.0, said.append).maybe_save({"head": old, "opt": opt}, force=True)
+    new = LingUNet(replace(cfg, in_channels=6)).eval()
+    new_opt = torch.optim.Adam(new.parameters())
+    _Stage("qa", tmp_path, 1.0, said.append).resume({"head": new, "opt": new_opt})
+    assert any("grew from (8, 4, 3, 3) to (8, 6, 3, 3)" in s for s in said), said
+    assert any("starts afresh" in s for s in said) and not new_opt.state
     extra = torch.randn(1, 2, 16, 16)
     with torch.no_grad():
         assert torch.equal(new(torch.cat([x, extra], 1), q), old(x, q))
+    new(torch.cat([x, extra], 1), q).sum().backward()
+    new_opt.step()  # the moments match the grown shapes
     _Stage("qa", tmp_path, 1.0, said.append).maybe_save({"head": new}, force=True)
     with pytest.raises(RuntimeError, match="saved"):
         _Stage("qa", tmp_path, 1.0, said.append).resume({"head": LingUNet(cfg)})
