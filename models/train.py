@@ -570,7 +570,7 @@ def train_qa(
     long_windows: tuple[tuple[int, int], ...] = QA_LONG_WINDOWS,
     long_per_house: int = 2,
     long_share: float = 0.75,
-    semantic_input: bool = True,
+    semantic_input: bool = False,
 ) -> dict:
     """LingUNet heads on the short tours' questions (``semantic_input``: the Ours heads also
     read the memory decoder's class probabilities, `PipelineConfig.semantic_input`); from

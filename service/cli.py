@@ -532,7 +532,7 @@ def _parser() -> argparse.ArgumentParser:
         "--stage", choices=("all", "encoder", "memory", "qa", "egobuffer"), default="all"
     )
     tr.add_argument("--encoder-minutes", type=float, default=40.0)
-    tr.add_argument("--memory-minutes", type=float, default=35.0)
+    tr.add_argument("--memory-minutes", type=float, default=47.0)
     tr.add_argument("--qa-minutes", type=float, default=80.0)
     tr.add_argument("--egobuffer-minutes", type=float, default=15.0)
     tr.add_argument("--restart", action="store_true", help="retrain stages already trained")
