@@ -295,8 +295,9 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         unobserved cells unchanged. Out of place (differentiable) when grad is enabled, in
         place otherwise.
         """
-        if gate_m is not None and (observed is None or top_mm is None):
-            raise ValueError("the height gate needs the memory's observed mask and top_mm")
+        if (observed is None) != (top_mm is None) or (gate_m is not None and top_mm is None):
+            raise ValueError("give the memory's observed mask and top_mm together (the height "
+                             "gate needs both)")  # fmt: skip
         bounds = proj.frame_bounds().tolist()
         inplace = not torch.is_grad_enabled()
         x_all = proj.feats.to(features.dtype)
