@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.data import class_lut
 from models.metrics import mask_scores
 from models.projection import project
 from storage.conventions import category_id
@@ -32,14 +33,6 @@ from storage.tourfile import read_frames, read_ground_truth
 __all__ = ["format_ceilings", "summarise", "tour_ceilings"]
 
 HIGHEST_TOLERANCE_M = 0.03  # a point this close below a cell's highest still relabels it
-
-
-def _class_lut(instances: dict[int, dict]) -> np.ndarray:
-    """instance id -> class id (0 for ids that are no instance)."""
-    lut = np.zeros(max((int(k) for k in instances), default=0) + 1, np.int64)
-    for iid, d in instances.items():
-        lut[int(iid)] = category_id(d["category"])
-    return lut
 
 
 def tour_ceilings(
@@ -51,7 +44,7 @@ def tour_ceilings(
         raise ValueError(f"{path} holds no ground truth (emqa.map and gt/observed_map)")
     geom, observed = gt.geom, gt.observed_map.astype(bool)
     n = geom.rows * geom.cols
-    lut = _class_lut(gt.instances)
+    lut = class_lut(gt.instances)
     latest = {s: torch.zeros(n, dtype=torch.int64) for s in strides}
     highest = {s: torch.zeros(n, dtype=torch.int64) for s in strides}
     top = {s: torch.full((n,), -np.inf, dtype=torch.float64) for s in strides}

@@ -21,7 +21,7 @@ from sim.groundtruth import observed_cells
 from storage.conventions import Intrinsics, category_id
 from storage.tourfile import GroundTruth, read_frames, read_ground_truth
 
-__all__ = ["HouseData", "load_house", "tour_files"]
+__all__ = ["HouseData", "class_lut", "load_house", "tour_files"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,14 @@ def tour_files(folder: str | Path) -> list[Path]:
     return files
 
 
+def class_lut(instances: dict) -> np.ndarray:
+    """(65536,) uint8: a ground truth's instance id -> class id (0 where no instance)."""
+    lut = np.zeros(65536, np.uint8)
+    for k, v in instances.items():
+        lut[int(k)] = category_id(v["category"])
+    return lut
+
+
 def load_house(
     path: str | Path, every: int = 1, max_frames: int | None = None, observed: bool = True
 ) -> HouseData:
@@ -84,9 +92,7 @@ def load_house(
     gt = read_ground_truth(path)
     if gt is None:
         raise ValueError(f"{path} has no ground truth (emqa.map); training needs simulator tours")
-    lut = np.zeros(65536, np.uint8)
-    for k, v in gt.instances.items():
-        lut[int(k)] = category_id(v["category"])
+    lut = class_lut(gt.instances)
     rgb, depth, c2w, labels, cells = [], [], [], [], []
     intr = None
     for i, f in enumerate(read_frames(path)):

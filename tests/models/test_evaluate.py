@@ -247,16 +247,17 @@ def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny
     import torch.nn.functional as F
 
     from models.baselines import EgoSemSegMap
-    from models.ceilings import _class_lut, summarise, tour_ceilings
+    from models.ceilings import summarise, tour_ceilings
+    from models.data import class_lut
     from storage.conventions import NUM_CLASSES, category_id
 
     got = tour_ceilings(tiny_tour, strides=(1, 2))
     gt = read_ground_truth(tiny_tour)
     obs = gt.observed_map.astype(bool)
-    lut = _class_lut(gt.instances)
+    lut = class_lut(gt.instances)
     maps = {s: EgoSemSegMap(gt.geom) for s in (1, 2)}
     for f in read_frames(tiny_tour):
-        labels = torch.from_numpy(lut[f.instances.astype(np.int64)])
+        labels = torch.from_numpy(lut[f.instances].astype(np.int64))
         depth = torch.from_numpy(f.depth_m)[None, None]
         c2w = torch.from_numpy(f.c2w)[None]
         for s, m in maps.items():
