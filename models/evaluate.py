@@ -44,7 +44,7 @@ from models._evalmodels import (
     load_models,
 )
 from models.baselines import EgoBuffer, EgoSemSegMap, LangOnly, stitch_chunks
-from models.lingunet import LingUNet
+from models.lingunet import LingUNet, decoder_prior_logits
 from models.memory import SceneMemory
 from models.metrics import (
     EgoSampling,
@@ -333,10 +333,14 @@ def _answer_probs(
     q: torch.Tensor,
     observed: torch.Tensor,
     batch: int,
+    prior: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """`Pipeline.answer_many` on a ready input, ``batch`` questions a call: x (1, C, R, Cc),
-    q (Q, q_dim) -> (Q, R, Cc) probabilities, 0 on unobserved cells."""
-    logits = torch.cat([net.answer_batch(x, q[i : i + batch]) for i in range(0, len(q), batch)])
+    q (Q, q_dim) [, the LingUNet's decoder priors (Q, R, Cc)] -> (Q, R, Cc) probabilities, 0
+    on unobserved cells."""
+    part = (lambda i: (prior[i : i + batch],)) if prior is not None else (lambda i: ())
+    logits = torch.cat([net.answer_batch(x, q[i : i + batch], *part(i))
+                        for i in range(0, len(q), batch)])  # fmt: skip
     return torch.sigmoid(logits) * observed.to(logits.dtype)
 
 
@@ -357,6 +361,11 @@ def _topdown_predictions(
     cats = [parse_question(t).category for t in texts]
     observed = state.observed_map()  # (R, Cc) on the memory's grid
     temporal = functools.cache(state.temporal_map)  # (1, S, R, Cc), slow: once per tour
+    # (1, K, R, Cc) class probabilities, 0 unobserved: SMNetDecoder's map, the heads' priors
+    decoded = functools.cache(
+        lambda: models.ingest.memory_model.class_probs(state.feature_map(), observed)
+    )
+    log_odds = functools.cache(lambda: decoder_prior_logits(decoded()))  # (K, R, Cc)
     if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:
         with timer.time("shared"):
             temporal(N_SEGMENTS)
@@ -370,12 +379,14 @@ def _topdown_predictions(
                                    for i in range(0, len(texts), 8)])  # fmt: skip
                 pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
             elif m in (Method.OURS, Method.OURS_TEMPORAL):
+                prior = head.answer_priors(log_odds(), texts)  # None without a decoder prior
                 probs = _answer_probs(
                     head.lingunet,
                     _map_input(head, state, temporal),
                     q_emb[m],
                     observed,
                     cfg.question_batch,
+                    prior,
                 )
                 pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
             elif m is Method.LANG_ONLY:
@@ -383,8 +394,7 @@ def _topdown_predictions(
                 probs = _answer_probs(head[0], x, q_emb[m], observed, cfg.question_batch)
                 pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
             elif m is Method.SMNET_DECODER:  # `smnet_decoder_answer`, the decoder run once
-                decoded = models.ingest.memory_model.decode(state.feature_map())  # (1, K, R, Cc)
-                labels = (decoded[0].argmax(0) * observed).numpy()  # (R, Cc), 0 unobserved
+                labels = (decoded()[0].argmax(0) * observed).numpy()  # (R, Cc), 0 unobserved
                 ids = np.array([category_id(c) for c in cats])[:, None, None]  # (Q, 1, 1)
                 pred = to_grid(labels[None] == ids, state.geom, gt.geom)
             elif m is Method.EGO_SEMSEG:

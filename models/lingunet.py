@@ -16,6 +16,16 @@ anywhere on the map (e.g. the earliest time bin with sofa-like features). Unobse
 left out, so the service's crop of the map answers as the whole map does; the MLP's last layer
 starts at zero, so a trained plain LingUNet loads into it unchanged.
 
+Decoder prior (``decoder_prior``, the shipped heads): the answer logit is a learnt blend
+``a * own + b * prior + c`` of the LingUNet's own logit and the log-odds of the asked category
+in the memory decoder's top-down map (`decoder_prior_logits`; the SMNetDecoder baseline
+thresholds the same map). The heads then start from the decoded map's answer and learn what
+the category alone does not say: which of its instances a first/last question means, and where
+the decoded map is wrong. The three blend weights (``prior_mix``, starting at 1, 1, 0) are
+meant to train faster than the rest (the qa stage gives them a larger learning rate), so that a
+head can find the blend in a few hundred steps. The prior is added at full resolution, after
+the half-resolution logits are upsampled.
+
 The encoder depends on the memory only, so `LingUNet.answer_batch` runs it once for all the
 questions about one memory; the per-question part (text kernels + decoder) is batched.
 
@@ -42,7 +52,7 @@ from torch import nn
 from models._checkpoint import Checkpointable
 from models.losses import prior_bias
 
-__all__ = ["LingUNet", "LingUNetConfig"]
+__all__ = ["LingUNet", "LingUNetConfig", "decoder_prior_logits"]
 
 
 @dataclass(frozen=True)
@@ -54,7 +64,8 @@ class LingUNetConfig:
     logits bilinearly (the full-resolution transposed conv and head are most of a question's
     cost; answers are objects tens of cells wide); global_context: the deepest conditioned skip
     also gets, through a small MLP, its per-channel maximum over the map's observed blocks
-    (module doc)."""
+    (module doc); decoder_prior: the logits are blended with the asked category's log-odds in
+    the decoded map (module doc; `decode`'s ``prior``)."""
 
     in_channels: int = 64 + 20
     q_dim: int = 64
@@ -63,6 +74,7 @@ class LingUNetConfig:
     prior: float = 0.01
     out_stride: int = 1
     global_context: bool = False
+    decoder_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.out_stride not in (1, 2):
@@ -103,6 +115,8 @@ class LingUNet(nn.Module, Checkpointable):
                                       nn.Linear(c, c))  # fmt: skip
             nn.init.zeros_(self.glob[-1].weight)  # starts as the plain LingUNet
             nn.init.zeros_(self.glob[-1].bias)
+        if cfg.decoder_prior:  # (own, prior, offset): starts as the sum of the two log-odds
+            self.prior_mix = nn.Parameter(torch.tensor([1.0, 1.0, 0.0]))
 
     def encode(self, memory: torch.Tensor) -> list[torch.Tensor]:
         """memory: (B, in_channels, H, W) -> the three levels' features, (B, width, H/2^l, W/2^l)
@@ -126,16 +140,37 @@ class LingUNet(nn.Module, Checkpointable):
         return self.glob(pooled.to(self.glob[0].weight.dtype))
 
     def decode(
-        self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int], taps: bool = False
+        self,
+        enc: list[torch.Tensor],
+        q: torch.Tensor,
+        size: tuple[int, int],
+        taps: bool = False,
+        prior: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """enc: `encode`'s levels with batch 1 (shared) or Q; q: (Q, q_dim) -> logits (Q, H, W).
 
         ``taps``: compute it as `_decode_taps` where that applies (one shared encoding,
-        ``out_stride`` 2, no autograd), one question at a time."""
+        ``out_stride`` 2, no autograd), one question at a time. ``prior`` (Q, H, W): each
+        question's decoder prior (its category's row of `decoder_prior_logits`), required with
+        ``decoder_prior`` and refused without."""
+        if self.config.decoder_prior != (prior is not None):
+            raise ValueError("this LingUNet " + ("needs each question's decoder prior"
+                             if self.config.decoder_prior else "takes no decoder prior"))
         shared = enc[0].shape[0] == 1 and self.config.out_stride == 2
         if taps and shared and not torch.is_grad_enabled():
-            return torch.cat([self._decode_taps(enc, q[i : i + 1], size)
-                              for i in range(len(q))])  # fmt: skip
+            logits = torch.cat([self._decode_taps(enc, q[i : i + 1], size)
+                                for i in range(len(q))])  # fmt: skip
+        else:
+            logits = self._decode(enc, q, size)
+        if prior is None:
+            return logits
+        a, b, c = self.prior_mix.to(logits.dtype)
+        return a * logits + b * prior.to(logits.dtype) + c
+
+    def _decode(
+        self, enc: list[torch.Tensor], q: torch.Tensor, size: tuple[int, int]
+    ) -> torch.Tensor:
+        """`decode` as written (autograd, any batch), without the prior."""
         c = self.config.width
         qn = F.normalize(q, dim=-1)  # (Q, q_dim), L2-normalised as the appendix
         skips = []
@@ -220,20 +255,41 @@ class LingUNet(nn.Module, Checkpointable):
         logits = F.interpolate(logits, size=tuple(size), mode="bilinear", align_corners=False)
         return logits[:, 0]  # (Q, H, W)
 
-    def forward(self, memory: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        """memory: (B, in_channels, H, W), q: (B, q_dim) -> logits (B, H, W); a question a map."""
-        return self.decode(self.encode(memory), q, (memory.shape[-2], memory.shape[-1]))
+    def forward(
+        self, memory: torch.Tensor, q: torch.Tensor, prior: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """memory: (B, in_channels, H, W), q: (B, q_dim) [, prior (B, H, W)] -> logits
+        (B, H, W); a question a map."""
+        size = (memory.shape[-2], memory.shape[-1])
+        return self.decode(self.encode(memory), q, size, prior=prior)
 
-    def answer_batch(self, memory: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    def answer_batch(
+        self, memory: torch.Tensor, q: torch.Tensor, prior: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Several questions about one memory, the encoder run once.
 
-        memory: (1, in_channels, H, W) or (in_channels, H, W); q: (Q, q_dim) -> logits (Q, H, W).
+        memory: (1, in_channels, H, W) or (in_channels, H, W); q: (Q, q_dim) [, prior
+        (Q, H, W)] -> logits (Q, H, W).
         """
         if memory.dim() == 3:
             memory = memory.unsqueeze(0)  # (1, C, H, W)
         if memory.shape[0] != 1:
             raise ValueError(f"answer_batch takes one memory, got a batch of {memory.shape[0]}")
-        return self.decode(self.encode(memory), q, (memory.shape[-2], memory.shape[-1]))
+        size = (memory.shape[-2], memory.shape[-1])
+        return self.decode(self.encode(memory), q, size, prior=prior)
+
+
+PRIOR_EPS = 1e-4  # class probabilities clipped to [eps, 1 - eps] before their log-odds
+
+
+def decoder_prior_logits(class_probs: torch.Tensor) -> torch.Tensor:
+    """The priors of every category: the log-odds of each class in the decoded map.
+
+    class_probs: (1, K, H, W) `SceneMemoryModel.class_probs` (zero off the observed cells) ->
+    (K, H, W) float32, log(p / (1 - p)) with p clipped to [PRIOR_EPS, 1 - PRIOR_EPS] (about
+    -9.2 where p is 0: unobserved cells); a question's prior is its category's row."""
+    p = class_probs[0].float().clamp(PRIOR_EPS, 1.0 - PRIOR_EPS)
+    return torch.log(p) - torch.log1p(-p)
 
 
 _BAND_ELEMENTS = 1 << 21  # a band's (rows, w2, Q, 9c) tap products: 4 MB in bf16

@@ -21,7 +21,7 @@ import torch
 
 from models._checkpoint import config_from_dict
 from models.encoder import EncoderConfig, RGBDEncoder
-from models.lingunet import LingUNet, LingUNetConfig
+from models.lingunet import LingUNet, LingUNetConfig, decoder_prior_logits
 from models.memory import GROW_BLOCK_CELLS, MemoryConfig, SceneMemory, SceneMemoryModel
 from models.projection import (
     MAX_ABOVE_CAMERA_M,
@@ -31,9 +31,9 @@ from models.projection import (
     project,
     valid_extent,
 )
-from models.question import QuestionEncoder
+from models.question import QuestionEncoder, parse_question
 from models.temporal import N_SEGMENTS
-from storage.conventions import CELL_M, Intrinsics, MapGeometry
+from storage.conventions import CELL_M, Intrinsics, MapGeometry, category_id
 
 __all__ = ["Frames", "OutputSpace", "Pipeline", "PipelineConfig", "egocentric_lookup"]
 
@@ -291,9 +291,33 @@ class Pipeline:
                 parts.append(self.memory_model.class_probs(x, obs))
         return torch.cat(parts, dim=1) if len(parts) > 1 else x
 
+    def class_probs(
+        self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
+    ) -> torch.Tensor:
+        """(1, num_classes, rows, cols) the memory decoder's class probabilities, zero off the
+        observed cells (``box``: those rows and columns only, as `memory_input`)."""
+        x, obs = state.feature_map(), state.observed_map()
+        if box is not None:
+            x = x[..., box[0] : box[1], box[2] : box[3]]
+            obs = obs[box[0] : box[1], box[2] : box[3]]
+        with self._autocast():
+            return self.memory_model.class_probs(x, obs)
+
+    def answer_priors(self, log_odds: torch.Tensor | None, questions: list[str]):
+        """(Q, rows, cols) float32 each question's prior for a LingUNet with
+        ``decoder_prior``: its category's row of ``log_odds`` (K, rows, cols),
+        `decoder_prior_logits` of the decoded map; None for a LingUNet without one."""
+        if not self.lingunet.config.decoder_prior:
+            return None
+        if log_odds is None:
+            raise ValueError("a LingUNet with a decoder prior needs the decoded map")
+        ids = torch.tensor([category_id(parse_question(t).category) for t in questions])
+        return log_odds[ids].float()
+
     def _answer_encoding(self, state: SceneMemory):
-        """(box, LingUNet encoder levels, observed crop) for this version of the memory,
-        computed once and kept in ``state.cache``; None when nothing was observed."""
+        """(box, LingUNet encoder levels, observed crop, the decoded map's log-odds or None)
+        for this version of the memory, computed once and kept in ``state.cache``; None when
+        nothing was observed."""
         key = (state.temporal.n_frames, state.geom, self.fast)
         slot = ("answer", id(self.lingunet))  # pipelines sharing a memory keep their own
         hit = state.cache.get(slot)
@@ -314,7 +338,10 @@ class Pipeline:
         x = self.memory_input(state, box).contiguous(memory_format=torch.channels_last)
         with self._autocast():
             enc = self.lingunet.encode(x)
-        value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float())
+        odds = None
+        if self.lingunet.config.decoder_prior:  # kept as the encoding (bf16: 26 MB at 1000^2)
+            odds = decoder_prior_logits(self.class_probs(state, box)).to(enc[0].dtype)
+        value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float(), odds)
         state.cache[slot] = (key, value)
         return value
 
@@ -339,7 +366,12 @@ class Pipeline:
         questions (zero on never-observed cells)."""
         q = self._question_embeddings(questions)  # (Q, q_dim)
         if not self.fast:  # the reference: the whole map, fp32, nothing kept
-            probs = torch.sigmoid(self.lingunet.answer_batch(self.memory_input(state), q))
+            odds = None
+            if self.lingunet.config.decoder_prior:
+                odds = decoder_prior_logits(self.class_probs(state))
+            prior = self.answer_priors(odds, questions)
+            logits = self.lingunet.answer_batch(self.memory_input(state), q, prior)
+            probs = torch.sigmoid(logits)
             return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)
         g = state.geom
         if g.rows == 0 or g.cols == 0:
@@ -348,9 +380,10 @@ class Pipeline:
         prep = self._answer_encoding(state)
         if prep is None:
             return out
-        (r0, r1, c0, c1), enc, obs = prep
+        (r0, r1, c0, c1), enc, obs, odds = prep
+        prior = self.answer_priors(odds, questions)
         with self._autocast():
-            logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0), taps=True)
+            logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0), taps=True, prior=prior)
         out[:, r0:r1, c0:c1] = torch.sigmoid(logits.float()) * obs
         return out
 

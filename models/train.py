@@ -37,16 +37,16 @@ import torch.nn.functional as F
 from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode, LangOnly, LangOnlyConfig
 from models.data import HouseData, load_house, tour_files
 from models.encoder import EncoderConfig, RGBDEncoder
-from models.lingunet import LingUNet, LingUNetConfig
+from models.lingunet import LingUNet, LingUNetConfig, decoder_prior_logits
 from models.losses import masked_cross_entropy, sigmoid_focal_loss
 from models.memory import MemoryConfig, SceneMemory, SceneMemoryModel
 from models.metrics import mask_scores
 from models.pipeline import PipelineConfig
 from models.projection import project
-from models.question import QuestionEncoder
+from models.question import QuestionEncoder, parse_question
 from sim.groundtruth import observed_cells
 from sim.short_tours import ShortTour, cut_short_tours
-from storage.conventions import NUM_CLASSES
+from storage.conventions import NUM_CLASSES, category_id
 
 __all__ = ["STAGES", "train"]
 
@@ -62,6 +62,8 @@ QA_LONG_WINDOWS = ((100, 320), (200, 400), (400, 512))
 # the memory stage's second phase: the GRU frozen, its decoder on short tours and those windows
 MEMORY_DECODER_FROM_MINUTES = 20.0
 QA_LONG_FROM_MINUTES = 25.0
+# the decoder-prior heads' blend weights (`LingUNetConfig.decoder_prior`) learn this much faster
+MIX_LR_FACTOR = 50.0
 # the memories' height gate (`PipelineConfig.height_gate_m`), written into pipeline.json
 HEIGHT_GATE_M = 0.05
 
@@ -513,15 +515,17 @@ def _qa_samples(
 
 
 def _qa_heads(
-    mem_dim: int, n_seg: int, prior: float, n_classes: int = 0
+    mem_dim: int, n_seg: int, prior: float, n_classes: int = 0, decoder_prior: bool = False
 ) -> dict[str, tuple[torch.nn.Module, QuestionEncoder]]:
-    """n_classes: the decoded map's class channels the Ours heads also read (0: none)."""
+    """n_classes: the decoded map's class channels the Ours heads also read (0: none);
+    decoder_prior: the Ours heads add the asked category's log-odds in the decoded map."""
 
     def lingunet(in_channels: int) -> LingUNet:
         # logits at half resolution, upsampled: a quarter of the decoder's cost (docs/models.md)
         # and the deepest skip's global context (first/last questions compare the whole map)
         return LingUNet(LingUNetConfig(in_channels=in_channels, width=32, head_dim=32,
-                                       prior=prior, out_stride=2, global_context=True))  # fmt: skip
+                                       prior=prior, out_stride=2, global_context=True,
+                                       decoder_prior=decoder_prior))  # fmt: skip
 
     return {
         "ours+temporal": (lingunet(mem_dim + n_seg + n_classes), QuestionEncoder()),
@@ -534,8 +538,15 @@ def _optimise_heads(
     heads: dict[str, tuple[torch.nn.Module, QuestionEncoder]], lr: float, weight_decay: float
 ) -> tuple[dict[str, torch.optim.Optimizer], dict]:
     """One Adam per (head, question encoder) pair, and everything a stage's state must hold."""
+
+    def groups(h: torch.nn.Module, q: QuestionEncoder) -> list[dict]:
+        mix = [p for n, p in h.named_parameters() if n == "prior_mix"]
+        rest = [p for n, p in h.named_parameters() if n != "prior_mix"] + [*q.parameters()]
+        fast = [{"params": mix, "lr": lr * MIX_LR_FACTOR, "weight_decay": 0.0}] if mix else []
+        return [{"params": rest}, *fast]
+
     opts = {
-        n: torch.optim.Adam([*h.parameters(), *q.parameters()], lr=lr, weight_decay=weight_decay)
+        n: torch.optim.Adam(groups(h, q), lr=lr, weight_decay=weight_decay)
         for n, (h, q) in heads.items()
     }
     mods: dict = {f"{n}.head": h for n, (h, _) in heads.items()}
@@ -552,6 +563,17 @@ def _head_input(
         return temporal.float()
     parts = [mem.float()] + ([temporal.float()] if name == "ours+temporal" else [])
     return torch.cat(parts + ([sem.float()] if semantic else []), dim=1)
+
+
+def _head_logits(
+    head: torch.nn.Module, x: torch.Tensor, q: torch.Tensor, sem: torch.Tensor, texts: list[str]
+) -> torch.Tensor:
+    """A head's answer logits, with each question's decoder prior when the head takes one
+    (`Pipeline.answer_priors`)."""
+    if not getattr(head.config, "decoder_prior", False):
+        return head.answer_batch(x, q)
+    ids = torch.tensor([category_id(parse_question(t).category) for t in texts])
+    return head.answer_batch(x, q, decoder_prior_logits(sem)[ids])
 
 
 def train_qa(
@@ -571,9 +593,12 @@ def train_qa(
     long_per_house: int = 2,
     long_share: float = 0.75,
     semantic_input: bool = False,
+    decoder_prior: bool = True,
 ) -> dict:
     """LingUNet heads on the short tours' questions (``semantic_input``: the Ours heads also
-    read the memory decoder's class probabilities, `PipelineConfig.semantic_input`); from
+    read the memory decoder's class probabilities, `PipelineConfig.semantic_input`;
+    ``decoder_prior``: they add the asked category's log-odds in the decoded map,
+    `LingUNetConfig.decoder_prior`); from
     ``long_from_minutes`` of the budget on (None: never), ``long_share`` of the steps on longer
     windows (``long_windows``: (steps, crop cells) pairs, ``long_per_house`` of each per house),
     whose maps, distractors and time segments look more like a whole tour's; the rest stay on
@@ -603,7 +628,8 @@ def train_qa(
     st = _Stage("qa", out, minutes, say)
     pos = sum(float(s[4].float().mean()) for s in cache) / max(len(cache), 1)
     n_classes = model.config.num_classes if semantic_input else 0
-    heads = _qa_heads(model.config.mem_dim, pcfg.n_segments, max(pos, 1e-4), n_classes)
+    heads = _qa_heads(model.config.mem_dim, pcfg.n_segments, max(pos, 1e-4), n_classes,
+                      decoder_prior)  # fmt: skip
     opts, mods = _optimise_heads(heads, lr, weight_decay)
     st.resume(mods)
     losses: dict[str, list[float]] = {n: [] for n in heads}
@@ -623,7 +649,7 @@ def train_qa(
                 q = qenc.encode_texts(texts)  # (Q, q_dim)
                 x = _head_input(name, mem, temporal, sem, semantic_input)
                 with _autocast():
-                    logits = head.answer_batch(x, q)
+                    logits = _head_logits(head, x, q, sem, texts)
                 loss = sigmoid_focal_loss(logits.float(), targets.float(), gamma=2.0)
                 (loss / accumulate).backward()
                 losses[name].append(loss.item())
@@ -641,7 +667,7 @@ def train_qa(
         with torch.no_grad():
             for mem, temporal, sem, texts, targets in val:
                 x = _head_input(name, mem, temporal, sem, semantic_input)
-                probs = torch.sigmoid(head.answer_batch(x, qenc.encode_texts(texts)))
+                probs = torch.sigmoid(_head_logits(head, x, qenc.encode_texts(texts), sem, texts))
                 for thr, scores in ious.items():
                     for p, t in zip(probs >= thr, targets, strict=True):
                         scores.append(mask_scores(p.numpy(), t.numpy()).iou)

@@ -57,6 +57,40 @@ def test_half_resolution_decoder() -> None:
         LingUNetConfig(out_stride=4)
 
 
+def test_decoder_prior_blends_the_category_log_odds_and_trains_the_blend() -> None:
+    """test that a LingUNet with the decoder prior answers a * its plain self's logits + b * the
+    given prior + c (bilinear logits at half resolution, the prior at full), that the loss
+    reaches every parameter including the blend, that a missing or unexpected prior is refused,
+    and that the prior is the clipped log-odds of the decoded classes."""
+    cfg = replace(CFG, out_stride=2, global_context=True, decoder_prior=True)
+    torch.manual_seed(0)
+    net = LingUNet(cfg)
+    plain = LingUNet(replace(cfg, decoder_prior=False))
+    plain.load_state_dict({k: v for k, v in net.state_dict().items() if k != "prior_mix"})
+    mem, q, prior = torch.randn(1, 12, 21, 18), torch.randn(3, 16), torch.randn(3, 21, 18)
+    own = plain.answer_batch(mem, q)
+    assert torch.allclose(net.answer_batch(mem, q, prior), own + prior, atol=1e-5)  # at first
+    with torch.no_grad():
+        net.prior_mix.copy_(torch.tensor([0.5, 0.7, -1.5]))
+    out = net.answer_batch(mem, q, prior)
+    assert torch.allclose(out, 0.5 * own + 0.7 * prior - 1.5, atol=1e-5)
+    with torch.no_grad():  # the tap decoder adds it alike
+        taps = net.decode(net.encode(mem), q, (21, 18), taps=True, prior=prior)
+    assert torch.allclose(taps, out, atol=1e-4)
+    sigmoid_focal_loss(out, (torch.rand(3, 21, 18) < 0.1).float()).backward()
+    assert_all_grads(net)
+    assert net.prior_mix.grad is not None and bool((net.prior_mix.grad != 0).all())
+    with pytest.raises(ValueError, match="needs each question's decoder prior"):
+        net.answer_batch(mem, q)
+    with pytest.raises(ValueError, match="takes no decoder prior"):
+        plain.answer_batch(mem, q, prior)
+    probs = torch.tensor([0.0, 0.5, 0.9, 1.0]).view(1, 4, 1, 1)
+    odds = lingunet.decoder_prior_logits(probs)[:, 0, 0]
+    eps = lingunet.PRIOR_EPS
+    want = torch.tensor([math.log(eps / (1 - eps)), 0.0, math.log(9.0), math.log((1 - eps) / eps)])
+    assert odds.shape == (4,) and torch.allclose(odds, want, atol=1e-3)
+
+
 def test_focal_loss_down_weights_easy_cells() -> None:
     """test that focal loss with gamma 2 is below BCE and near zero for confident right answers."""
     logits = torch.tensor([[[4.0, -4.0, 0.5]]])

@@ -109,13 +109,16 @@ def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> Non
     assert len(pipe._q_cache) <= 3
 
 
-@pytest.mark.parametrize(("last_row", "semantic"), [(76, False), (77, False), (77, True)])
+@pytest.mark.parametrize(("last_row", "semantic", "prior"),
+                         [(76, False, False), (77, False, False), (77, True, False),
+                          (77, False, True)])  # fmt: skip
 def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, semantic: bool,
+                                                                prior: bool,
                                                                 monkeypatch) -> None:  # fmt: skip
     """test that, bf16 aside, decoding only the observed box changes no probability, whether
     the box's raw size is odd or even (the half-resolution logits must be upsampled by exactly 2
     on both paths; an odd box once moved the answers' edges), also with the decoded classes as
-    input (decoded on the box, they must equal the whole map's)."""
+    input or as the answers' prior (decoded on the box, they must equal the whole map's)."""
     from dataclasses import replace
 
     from models.lingunet import LingUNet
@@ -126,8 +129,11 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     torch.manual_seed(3)
     pipe = tiny_pipeline(semantic_input=semantic)
     assert pipe.lingunet.config.in_channels == 8 + 20 + (13 if semantic else 0)
-    pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, global_context=True))
+    pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, global_context=True,
+                                     decoder_prior=prior))  # fmt: skip
     for p in pipe.lingunet.parameters():
+        p.data.normal_(0, 0.3)
+    for p in pipe.memory_model.decoder.parameters():  # a decoded map far from uniform
         p.data.normal_(0, 0.3)
     state = SceneMemory.create(pipe.memory_model.config.mem_dim, MapGeometry(0, 0, 0.02, 200, 200),
                                pipe.cfg.temporal_bins)  # fmt: skip
