@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 from models._evalmodels import (
     EGOBUFFER_MODES,
+    HEAD_FILES,
     THRESHOLDS_FILE,
     Method,
     Models,
@@ -55,7 +56,7 @@ from models.metrics import (
     summarise,
     to_grid,
 )
-from models.pipeline import Frames, Pipeline
+from models.pipeline import CHECKPOINT_FILES, Frames, Pipeline
 from models.pose_noise import PoseNoise
 from models.question import QuestionEncoder, parse_question
 from models.temporal import N_SEGMENTS
@@ -229,10 +230,13 @@ def evaluate_tour(
     timer: _Timer | None = None,
     progress: Progress | None = None,
     sweep: Sequence[float] | None = None,
+    prior_weights: Sequence[float] = (),
 ) -> dict:
     """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions:
     {method: [QuestionScores]}; with ``sweep``, {threshold: {method: [top-down IoU]}} instead
-    (one ingestion for every threshold)."""
+    (one ingestion for every threshold), and with ``prior_weights`` also {(threshold, r):
+    {method: [top-down IoU]}} for the methods whose heads have a decoder prior, their blend's
+    prior weight set to r times its own-logit weight (`set_prior_weight`; restored after)."""
     cfg, timer = config or EvalConfig(), timer or _Timer()
     pipe = models.ingest
     if pipe is None:
@@ -301,6 +305,21 @@ def evaluate_tour(
                 m: [mask_scores(p, g, observed).iou for p, g in zip(preds[m], truth, strict=True)]
                 for m in methods
             }
+        blended = [m for m in methods if _has_prior(models.heads[m])]
+        for r in prior_weights if blended else ():
+            saved = {m: set_prior_weight(models.heads[m].lingunet, r) for m in blended}
+            try:
+                for t in sweep:
+                    at_t = dataclasses.replace(cfg, threshold=t)
+                    preds = _topdown_predictions(
+                        models, blended, state, gt, texts, q_emb, semseg, stitched, at_t, timer
+                    )
+                    out[(t, r)] = {m: [mask_scores(p, g, observed).iou
+                                       for p, g in zip(preds[m], truth, strict=True)]
+                                   for m in blended}  # fmt: skip
+            finally:
+                for m, mix in saved.items():
+                    models.heads[m].lingunet.prior_mix.data.copy_(mix)
         return out
     preds = _topdown_predictions(
         models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer
@@ -314,6 +333,20 @@ def evaluate_tour(
         pipe.cfg.max_above_camera_m,
     )
     return {m: scores[m.value] for m in methods}
+
+
+def _has_prior(head: Any) -> bool:
+    """An Ours head whose LingUNet blends in the decoder prior."""
+    return isinstance(head, Pipeline) and head.lingunet.config.decoder_prior
+
+
+def set_prior_weight(net: LingUNet, ratio: float) -> torch.Tensor:
+    """Set a decoder-prior LingUNet's prior weight b to ``ratio`` times its own-logit weight a
+    (`LingUNetConfig.decoder_prior`); returns the blend before."""
+    before = net.prior_mix.detach().clone()
+    with torch.no_grad():
+        net.prior_mix[1] = ratio * net.prior_mix[0]
+    return before
 
 
 def _map_input(pipe: Pipeline, state: SceneMemory, temporal: Callable) -> torch.Tensor:
@@ -404,6 +437,10 @@ def _topdown_predictions(
                 pred = (stitched[m] >= thr).numpy()
             out[m] = pred.astype(bool) & gt.observed_map
     return out
+
+
+# the decoder-prior weights `calibrate` tries, as ratios to each head's own-logit weight
+PRIOR_WEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 
 
 # -- the table ------------------------------------------------------------------------------
@@ -530,24 +567,59 @@ def calibrate(
         "EgoBuffer-Attn",
     ),
     progress: Progress | None = None,
+    prior_weights: Sequence[float] = PRIOR_WEIGHTS,
 ) -> dict[str, Any]:
     """Answer thresholds chosen on whole (val) tours: the mean top-down IoU of each method at
     each threshold, and the best; written to ``weights/thresholds.json`` (and ``pipeline.json``
-    ``answer_threshold`` for Ours+temporal) by `write_thresholds`."""
+    ``answer_threshold`` for Ours+temporal) by `write_thresholds`. A head with a decoder prior
+    gets its blend's prior weight chosen with its threshold, among ``prior_weights`` (ratios
+    to its own-logit weight) and the trained one ("trained" in ``iou_blend``; ``best_blend``,
+    written into its checkpoint by `write_prior_weights`)."""
     models = load_models(weights)
     _channels_last(models)
     run = [Method(m) for m in methods if Method(m) in models.heads]
-    ious: dict[float, dict[Method, list[float]]] = {t: {m: [] for m in run} for t in thresholds}
+    ious: dict[Any, dict[Method, list[float]]] = {}
     for path in tours:
-        got = evaluate_tour(path, models, run, EvalConfig(), progress=progress, sweep=thresholds)
-        for t, per in got.items():
+        got = evaluate_tour(path, models, run, EvalConfig(), progress=progress, sweep=thresholds,
+                            prior_weights=prior_weights)  # fmt: skip
+        for key, per in got.items():
             for m, v in per.items():
-                ious[t][m] += v
-    table = {m.value: {f"{t:g}": round(float(np.mean(ious[t][m])), 4) for t in thresholds}
-             for m in run}  # fmt: skip
-    best = {m: float(max(v, key=lambda k: (v[k], -abs(float(k) - 0.5)))) for m, v in table.items()}
+                ious.setdefault(key, {}).setdefault(m, []).extend(v)
+    mean = {k: {m: round(float(np.mean(v)), 4) for m, v in per.items()} for k, per in ious.items()}
+    table = {m.value: {f"{t:g}": mean[t][m] for t in thresholds} for m in run}
+    tie = lambda t: -abs(float(t) - 0.5)  # noqa: E731  equal IoUs: the threshold nearer 0.5
+    best = {m: float(max(v, key=lambda k: (v[k], tie(k)))) for m, v in table.items()}
+    blend: dict[str, dict[str, dict[str, float]]] = {}
+    for (t, r), per in ((k, p) for k, p in mean.items() if isinstance(k, tuple)):
+        for m, v in per.items():
+            blend.setdefault(m.value, {}).setdefault(f"{r:g}", {})[f"{t:g}"] = v
+    best_blend: dict[str, float | str] = {}
+    for m, by_r in blend.items():
+        by_r["trained"] = table[m]
+        r_best, t_best = max(((r, t) for r, v in by_r.items() for t in v),
+                             key=lambda rt: (by_r[rt[0]][rt[1]], rt[0] == "trained",
+                                             tie(rt[1])))  # fmt: skip
+        best[m] = float(t_best)
+        best_blend[m] = r_best if r_best == "trained" else float(r_best)
     n = len(ious[thresholds[0]][run[0]]) if run else 0
-    return {"tours": [str(t) for t in tours], "questions": n, "iou": table, "best": best}
+    out = {"tours": [str(t) for t in tours], "questions": n, "iou": table, "best": best}
+    if blend:
+        out |= {"iou_blend": blend, "best_blend": best_blend}
+    return out
+
+
+def write_prior_weights(weights: str | Path, best_blend: dict[str, float | str]) -> None:
+    """Store each decoder-prior head's calibrated prior weight (`calibrate`'s ``best_blend``:
+    a ratio to its own-logit weight, or "trained" to leave it) in its checkpoint."""
+    d = Path(weights)
+    files = {Method.OURS_TEMPORAL: d / CHECKPOINT_FILES["lingunet"]}
+    files |= {m: d / sub / name for m, (sub, name) in HEAD_FILES.items()}
+    for m, r in best_blend.items():
+        if r == "trained":
+            continue
+        net = LingUNet.from_checkpoint(files[Method(m)])
+        set_prior_weight(net, float(r))
+        net.save_checkpoint(files[Method(m)])
 
 
 def write_thresholds(weights: str | Path, best: dict[str, float]) -> None:

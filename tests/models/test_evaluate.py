@@ -240,6 +240,35 @@ def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, 
     assert json.loads((tmp_path / "pipeline.json").read_text())["answer_threshold"] == 0.7
 
 
+def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(tiny_tour,
+                                                                           tmp_path) -> None:
+    """test that with prior_weights the sweep also scores each (threshold, ratio) for the heads
+    with a decoder prior only, that the ratio changes their answers and is undone afterwards,
+    and that write_prior_weights stores a chosen ratio in the head's checkpoint."""
+    from models._evalmodels import load_models
+    from models.evaluate import evaluate_tour, write_prior_weights
+    from models.lingunet import LingUNet
+
+    models = load_models(None, random_init=True, sizes=TINY_SIZES)
+    head = models.heads[Method.OURS_TEMPORAL]
+    head.lingunet = LingUNet(replace(head.lingunet.config, decoder_prior=True)).eval()
+    before = head.lingunet.prior_mix.detach().clone()
+    methods = [Method.OURS_TEMPORAL, Method.LANG_ONLY]
+    got = evaluate_tour(tiny_tour, models, methods, sweep=(0.0001,), prior_weights=(0.0, 5.0))
+    assert set(got) == {0.0001, (0.0001, 0.0), (0.0001, 5.0)}
+    assert set(got[(0.0001, 5.0)]) == {Method.OURS_TEMPORAL}
+    # at a threshold this low only a heavily weighted prior (log-odds of -2.5 for a class of 13,
+    # times 5) keeps cells out of the answer
+    assert got[(0.0001, 0.0)] != got[(0.0001, 5.0)]
+    assert torch.equal(head.lingunet.prior_mix, before)
+    head.lingunet.save_checkpoint(tmp_path / "lingunet.safetensors")
+    write_prior_weights(tmp_path, {"Ours+temporal": 2.0})
+    mix = LingUNet.from_checkpoint(tmp_path / "lingunet.safetensors").prior_mix
+    assert torch.allclose(mix, torch.tensor([before[0], 2.0 * before[0], before[2]]))
+    write_prior_weights(tmp_path, {"Ours+temporal": "trained"})
+    assert torch.equal(LingUNet.from_checkpoint(tmp_path / "lingunet.safetensors").prior_mix, mix)
+
+
 def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny_tour) -> None:
     """test that `emqa ceilings` scores the ground-truth map's category cells as computed here,
     and that its latest-frame projection of the true pixel classes equals EgoSemSegMap fed
