@@ -279,16 +279,13 @@ class Pipeline:
         if state.geom.rows == 0 or state.geom.cols == 0:
             raise ValueError("the memory is empty: no frame has been added")
         x = state.feature_map()
-        obs = state.observed_map()
         if box is not None:
             x = x[..., box[0] : box[1], box[2] : box[3]]
-            obs = obs[box[0] : box[1], box[2] : box[3]]
         parts = [x]
         if self.cfg.use_temporal:
             parts.append(state.temporal_map(self.cfg.n_segments, box))
         if self.cfg.semantic_input:  # bf16 on the fast path, as the LingUNet after it
-            with self._autocast():
-                parts.append(self.memory_model.class_probs(x, obs))
+            parts.append(self.class_probs(state, box))
         return torch.cat(parts, dim=1) if len(parts) > 1 else x
 
     def class_probs(

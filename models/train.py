@@ -573,7 +573,7 @@ def _head_logits(
     if not getattr(head.config, "decoder_prior", False):
         return head.answer_batch(x, q)
     ids = torch.tensor([category_id(parse_question(t).category) for t in texts])
-    return head.answer_batch(x, q, decoder_prior_logits(sem)[ids])
+    return head.answer_batch(x, q, decoder_prior_logits(sem[:, ids]))  # (Q, R, Cc)
 
 
 def train_qa(
