@@ -31,9 +31,9 @@ from models.projection import (
     project,
     valid_extent,
 )
-from models.question import QuestionEncoder, parse_question
+from models.question import QuestionEncoder, question_category_ids
 from models.temporal import N_SEGMENTS
-from storage.conventions import CELL_M, Intrinsics, MapGeometry, category_id
+from storage.conventions import CELL_M, Intrinsics, MapGeometry
 
 __all__ = ["Frames", "OutputSpace", "Pipeline", "PipelineConfig", "egocentric_lookup"]
 
@@ -308,8 +308,7 @@ class Pipeline:
             return None
         if log_odds is None:
             raise ValueError("a LingUNet with a decoder prior needs the decoded map")
-        ids = torch.tensor([category_id(parse_question(t).category) for t in questions])
-        return log_odds[ids].float()
+        return log_odds[question_category_ids(questions)].float()
 
     def _answer_encoding(self, state: SceneMemory):
         """(box, LingUNet encoder levels, observed crop, the decoded map's log-odds or None)

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from models._checkpoint import Checkpointable
-from storage.conventions import CATEGORIES
+from storage.conventions import CATEGORIES, category_id
 
 __all__ = [
     "SYNONYMS",
@@ -27,6 +27,7 @@ __all__ = [
     "QuestionType",
     "Tokenizer",
     "parse_question",
+    "question_category_ids",
 ]
 
 
@@ -134,6 +135,11 @@ def parse_question(text: str) -> ParsedQuestion:
         f"cannot parse {text!r}: expected 'where did you (first|last) see the X?', "
         "'where is my X?' or 'when did you (first|last) see the X?'"
     )
+
+
+def question_category_ids(texts: list[str]) -> torch.Tensor:
+    """(Q,) int64 class id of each question's category (`parse_question`; raises as it does)."""
+    return torch.tensor([category_id(parse_question(t).category) for t in texts], dtype=torch.long)
 
 
 class Tokenizer:

@@ -43,10 +43,10 @@ from models.memory import MemoryConfig, SceneMemory, SceneMemoryModel
 from models.metrics import mask_scores
 from models.pipeline import PipelineConfig
 from models.projection import project
-from models.question import QuestionEncoder, parse_question
+from models.question import QuestionEncoder, question_category_ids
 from sim.groundtruth import observed_cells
 from sim.short_tours import ShortTour, cut_short_tours
-from storage.conventions import NUM_CLASSES, category_id
+from storage.conventions import NUM_CLASSES
 
 __all__ = ["STAGES", "train"]
 
@@ -572,8 +572,8 @@ def _head_logits(
     (`Pipeline.answer_priors`)."""
     if not getattr(head.config, "decoder_prior", False):
         return head.answer_batch(x, q)
-    ids = torch.tensor([category_id(parse_question(t).category) for t in texts])
-    return head.answer_batch(x, q, decoder_prior_logits(sem[:, ids]))  # (Q, R, Cc)
+    prior = decoder_prior_logits(sem[:, question_category_ids(texts)])  # (Q, R, Cc)
+    return head.answer_batch(x, q, prior)
 
 
 def train_qa(
