@@ -56,7 +56,7 @@ from models.metrics import (
     summarise,
     to_grid,
 )
-from models.pipeline import CHECKPOINT_FILES, Frames, Pipeline
+from models.pipeline import CHECKPOINT_FILES, PIPELINE_FILE, Frames, Pipeline
 from models.pose_noise import PoseNoise
 from models.question import QuestionEncoder, parse_question
 from models.temporal import N_SEGMENTS
@@ -231,12 +231,16 @@ def evaluate_tour(
     progress: Progress | None = None,
     sweep: Sequence[float] | None = None,
     prior_weights: Sequence[float] = (),
+    timing_weights: Sequence[float] = (),
 ) -> dict:
     """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions:
     {method: [QuestionScores]}; with ``sweep``, {threshold: {method: [top-down IoU]}} instead
-    (one ingestion for every threshold), and with ``prior_weights`` also {(threshold, r):
-    {method: [top-down IoU]}} for the methods whose heads have a decoder prior, their blend's
-    prior weight set to r times its own-logit weight (`set_prior_weight`; restored after)."""
+    (one ingestion and one answer per question for every threshold), and with ``prior_weights``
+    also {(threshold, r): {method: [top-down IoU]}} for the methods whose heads have a decoder
+    prior, their blend's prior weight set to r times its own-logit weight (`set_prior_weight`),
+    and with ``timing_weights`` {(threshold, r, d): ...} for those of them with temporal
+    features (Ours+temporal), their ``instance_timing`` set to d, r also None (the blend as
+    loaded); everything set is restored after."""
     cfg, timer = config or EvalConfig(), timer or _Timer()
     pipe = models.ingest
     if pipe is None:
@@ -292,34 +296,40 @@ def evaluate_tour(
     if batch:
         run_batch(batch)
     stitched = stitcher.finish()
+    cfgs = {m: h.cfg for m, h in models.heads.items() if isinstance(h, Pipeline)}
     if sweep is not None:  # top-down IoU per threshold, no egocentric scoring
         observed = gt.observed_map.astype(bool)
         truth = [np.isin(gt.instance_map, a) & observed for a in answers]
         out: dict = {}
-        for t in sweep:
-            at_t = dataclasses.replace(cfg, threshold=t)
-            preds = _topdown_predictions(
-                models, methods, state, gt, texts, q_emb, semseg, stitched, at_t, timer
+
+        def score(run: Sequence[Method], key: Callable[[float], Any]) -> None:
+            got = _topdown_outputs(
+                models, run, state, gt, texts, q_emb, semseg, stitched, cfg, timer
             )
-            out[t] = {
-                m: [mask_scores(p, g, observed).iou for p, g in zip(preds[m], truth, strict=True)]
-                for m in methods
-            }
+            for t in sweep:
+                out[key(t)] = {m: [mask_scores(p, g, observed).iou for p, g in
+                                   zip(_binarise(got[m], t, state, gt), truth, strict=True)]
+                               for m in run}  # fmt: skip
+
+        score(methods, lambda t: t)
         blended = [m for m in methods if _has_prior(models.heads[m])]
-        for r in prior_weights if blended else ():
-            saved = {m: set_prior_weight(models.heads[m].lingunet, r) for m in blended}
+        timed = [m for m in blended if models.heads[m].cfg.use_temporal] if timing_weights else []
+        for r in [None, *prior_weights] if blended else ():
+            saved = {m: models.heads[m].lingunet.prior_mix.detach().clone() for m in blended}
+            for m in blended if r is not None else ():
+                set_prior_weight(models.heads[m].lingunet, r)
             try:
-                for t in sweep:
-                    at_t = dataclasses.replace(cfg, threshold=t)
-                    preds = _topdown_predictions(
-                        models, blended, state, gt, texts, q_emb, semseg, stitched, at_t, timer
-                    )
-                    out[(t, r)] = {m: [mask_scores(p, g, observed).iou
-                                       for p, g in zip(preds[m], truth, strict=True)]
-                                   for m in blended}  # fmt: skip
+                if r is not None:
+                    score(blended, lambda t, r=r: (t, r))
+                for d in timing_weights if timed else ():
+                    for m in timed:
+                        set_timing_weight(models.heads[m], d)
+                    score(timed, lambda t, r=r, d=d: (t, r, d))
             finally:
                 for m, mix in saved.items():
                     models.heads[m].lingunet.prior_mix.data.copy_(mix)
+                for m in timed:
+                    models.heads[m].cfg = cfgs[m]
         return out
     preds = _topdown_predictions(
         models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer
@@ -349,6 +359,12 @@ def set_prior_weight(net: LingUNet, ratio: float) -> torch.Tensor:
     return before
 
 
+def set_timing_weight(pipe: Pipeline, weight: float) -> None:
+    """Set a pipeline's ``instance_timing`` (`models.instances`), its cached answers dropped
+    with it (`Pipeline._answer_encoding` keys on whether it is used)."""
+    pipe.cfg = dataclasses.replace(pipe.cfg, instance_timing=float(weight))
+
+
 def _map_input(pipe: Pipeline, state: SceneMemory, temporal: Callable) -> torch.Tensor:
     """`Pipeline.memory_input` with the temporal channels computed once for all methods."""
     x = state.feature_map()  # (1, mem_dim, R, Cc)
@@ -367,14 +383,105 @@ def _answer_probs(
     observed: torch.Tensor,
     batch: int,
     prior: torch.Tensor | None = None,
+    timing: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """`Pipeline.answer_many` on a ready input, ``batch`` questions a call: x (1, C, R, Cc),
-    q (Q, q_dim) [, the LingUNet's decoder priors (Q, R, Cc)] -> (Q, R, Cc) probabilities, 0
-    on unobserved cells."""
+    q (Q, q_dim) [, the LingUNet's decoder priors (Q, R, Cc)] [, the instance timing's logits
+    (Q, R, Cc), `Pipeline.timing_logits`] -> (Q, R, Cc) probabilities, 0 on unobserved cells."""
     part = (lambda i: (prior[i : i + batch],)) if prior is not None else (lambda i: ())
     logits = torch.cat([net.answer_batch(x, q[i : i + batch], *part(i))
                         for i in range(0, len(q), batch)])  # fmt: skip
+    if timing is not None:
+        logits = logits + timing
     return torch.sigmoid(logits) * observed.to(logits.dtype)
+
+
+@dataclass
+class _Output:
+    """A method's answers before any threshold: probabilities (Q, R, Cc) on the memory's grid
+    (``on_memory``) or on the ground-truth grid, or masks (``binary``) on the latter."""
+
+    values: Any
+    binary: bool = False
+    on_memory: bool = True
+    threshold: float = 0.5  # the method's own (calibrated) threshold
+
+
+def _topdown_outputs(
+    models: Models,
+    methods: Sequence[Method],
+    state: SceneMemory,
+    gt: GroundTruth,
+    texts: list[str],
+    q_emb: dict[Method, torch.Tensor],
+    semseg: EgoSemSegMap | None,
+    stitched: dict[Method, torch.Tensor],
+    cfg: EvalConfig,
+    timer: _Timer,
+) -> dict[Method, _Output]:
+    """Each method's top-down answers before thresholding (`_binarise` makes them masks)."""
+    assert models.ingest is not None
+    cats = [parse_question(t).category for t in texts]
+    observed = state.observed_map()  # (R, Cc) on the memory's grid
+    temporal = functools.cache(state.temporal_map)  # (1, S, R, Cc), slow: once per tour
+    # (1, K, R, Cc) class probabilities, 0 unobserved: SMNetDecoder's map, the heads' priors
+    decoded = functools.cache(
+        lambda: models.ingest.memory_model.class_probs(state.feature_map(), observed)
+    )
+    log_odds = functools.cache(lambda: decoder_prior_logits(decoded()))  # (K, R, Cc)
+    labels = functools.cache(lambda: decoded()[0].argmax(0) * observed)  # (R, Cc), 0 unobserved
+    if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:
+        with timer.time("shared"):
+            temporal(N_SEGMENTS)
+    out: dict[Method, _Output] = {}
+    for m in methods:
+        thr = cfg.threshold if cfg.threshold is not None else models.thresholds.get(m, 0.5)
+        with timer.time(m):
+            head = models.heads[m]
+            if m in (Method.OURS, Method.OURS_TEMPORAL) and cfg.fast:
+                probs = torch.cat([head.answer_many(state, texts[i : i + 8])
+                                   for i in range(0, len(texts), 8)])  # fmt: skip
+                out[m] = _Output(probs, threshold=thr)
+            elif m in (Method.OURS, Method.OURS_TEMPORAL):
+                prior = head.answer_priors(log_odds(), texts)  # None without a decoder prior
+                timing = head.timing_logits(state, texts, labels()) if head.uses_timing else None
+                probs = _answer_probs(
+                    head.lingunet,
+                    _map_input(head, state, temporal),
+                    q_emb[m],
+                    observed,
+                    cfg.question_batch,
+                    prior,
+                    timing,
+                )
+                out[m] = _Output(probs, threshold=thr)
+            elif m is Method.LANG_ONLY:
+                x = temporal(head[0].config.n_segments)  # (1, S, R, Cc)
+                probs = _answer_probs(head[0], x, q_emb[m], observed, cfg.question_batch)
+                out[m] = _Output(probs, threshold=thr)
+            elif m is Method.SMNET_DECODER:  # `smnet_decoder_answer`, the decoder run once
+                ids = np.array([category_id(c) for c in cats])[:, None, None]  # (Q, 1, 1)
+                pred = to_grid(labels().numpy()[None] == ids, state.geom, gt.geom)
+                out[m] = _Output(pred, binary=True, on_memory=False)
+            elif m is Method.EGO_SEMSEG:
+                assert semseg is not None  # made on the ground-truth grid
+                pred = np.stack([semseg.answer(c).numpy() for c in cats])
+                out[m] = _Output(pred, binary=True, on_memory=False)
+            else:
+                out[m] = _Output(stitched[m], on_memory=False, threshold=thr)
+    return out
+
+
+def _binarise(
+    got: _Output, threshold: float | None, state: SceneMemory, gt: GroundTruth
+) -> np.ndarray:
+    """(Q, rows, cols) bool answers on the ground-truth grid, observed cells only, at
+    ``threshold`` (None: the method's own)."""
+    thr = got.threshold if threshold is None else threshold
+    pred = got.values if got.binary else (got.values >= thr).numpy()
+    if got.on_memory:
+        pred = to_grid(pred, state.geom, gt.geom)
+    return pred.astype(bool) & gt.observed_map
 
 
 def _topdown_predictions(
@@ -390,57 +497,15 @@ def _topdown_predictions(
     timer: _Timer,
 ) -> dict[Method, np.ndarray]:
     """(Q, rows, cols) bool answers on the ground-truth grid, observed cells only."""
-    assert models.ingest is not None
-    cats = [parse_question(t).category for t in texts]
-    observed = state.observed_map()  # (R, Cc) on the memory's grid
-    temporal = functools.cache(state.temporal_map)  # (1, S, R, Cc), slow: once per tour
-    # (1, K, R, Cc) class probabilities, 0 unobserved: SMNetDecoder's map, the heads' priors
-    decoded = functools.cache(
-        lambda: models.ingest.memory_model.class_probs(state.feature_map(), observed)
-    )
-    log_odds = functools.cache(lambda: decoder_prior_logits(decoded()))  # (K, R, Cc)
-    if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:
-        with timer.time("shared"):
-            temporal(N_SEGMENTS)
-    out: dict[Method, np.ndarray] = {}
-    for m in methods:
-        thr = cfg.threshold if cfg.threshold is not None else models.thresholds.get(m, 0.5)
-        with timer.time(m):
-            head = models.heads[m]
-            if m in (Method.OURS, Method.OURS_TEMPORAL) and cfg.fast:
-                probs = torch.cat([head.answer_many(state, texts[i : i + 8])
-                                   for i in range(0, len(texts), 8)])  # fmt: skip
-                pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
-            elif m in (Method.OURS, Method.OURS_TEMPORAL):
-                prior = head.answer_priors(log_odds(), texts)  # None without a decoder prior
-                probs = _answer_probs(
-                    head.lingunet,
-                    _map_input(head, state, temporal),
-                    q_emb[m],
-                    observed,
-                    cfg.question_batch,
-                    prior,
-                )
-                pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
-            elif m is Method.LANG_ONLY:
-                x = temporal(head[0].config.n_segments)  # (1, S, R, Cc)
-                probs = _answer_probs(head[0], x, q_emb[m], observed, cfg.question_batch)
-                pred = to_grid((probs >= thr).numpy(), state.geom, gt.geom)
-            elif m is Method.SMNET_DECODER:  # `smnet_decoder_answer`, the decoder run once
-                labels = (decoded()[0].argmax(0) * observed).numpy()  # (R, Cc), 0 unobserved
-                ids = np.array([category_id(c) for c in cats])[:, None, None]  # (Q, 1, 1)
-                pred = to_grid(labels[None] == ids, state.geom, gt.geom)
-            elif m is Method.EGO_SEMSEG:
-                assert semseg is not None  # made on the ground-truth grid
-                pred = np.stack([semseg.answer(c).numpy() for c in cats])
-            else:
-                pred = (stitched[m] >= thr).numpy()
-            out[m] = pred.astype(bool) & gt.observed_map
-    return out
+    got = _topdown_outputs(models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer)
+    return {m: _binarise(o, None, state, gt) for m, o in got.items()}
 
 
 # the decoder-prior weights `calibrate` tries, as ratios to each head's own-logit weight
 PRIOR_WEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+# the instance-timing weights it tries (`models.instances`: a logit penalty per unit of the
+# tour's length by which an instance missed being the first / last one)
+TIMING_WEIGHTS = (0.0, 5.0, 10.0, 20.0, 50.0, 200.0)
 
 
 # -- the table ------------------------------------------------------------------------------
@@ -568,20 +633,25 @@ def calibrate(
     ),
     progress: Progress | None = None,
     prior_weights: Sequence[float] = PRIOR_WEIGHTS,
+    timing_weights: Sequence[float] = TIMING_WEIGHTS,
 ) -> dict[str, Any]:
     """Answer thresholds chosen on whole (val) tours: the mean top-down IoU of each method at
     each threshold, and the best; written to ``weights/thresholds.json`` (and ``pipeline.json``
     ``answer_threshold`` for Ours+temporal) by `write_thresholds`. A head with a decoder prior
     gets its blend's prior weight chosen with its threshold, among ``prior_weights`` (ratios
     to its own-logit weight) and the trained one ("trained" in ``iou_blend``; ``best_blend``,
-    written into its checkpoint by `write_prior_weights`)."""
+    written into its checkpoint by `write_prior_weights`); one with temporal features too gets
+    its instance timing's weight chosen with them, among ``timing_weights`` (``iou_timing``
+    {r: {d: {threshold: IoU}}}; ``best_timing``, written to ``pipeline.json`` by
+    `write_timing_weight`)."""
     models = load_models(weights)
     _channels_last(models)
     run = [Method(m) for m in methods if Method(m) in models.heads]
     ious: dict[Any, dict[Method, list[float]]] = {}
     for path in tours:
         got = evaluate_tour(path, models, run, EvalConfig(), progress=progress, sweep=thresholds,
-                            prior_weights=prior_weights)  # fmt: skip
+                            prior_weights=prior_weights,
+                            timing_weights=timing_weights)  # fmt: skip
         for key, per in got.items():
             for m, v in per.items():
                 ious.setdefault(key, {}).setdefault(m, []).extend(v)
@@ -589,22 +659,40 @@ def calibrate(
     table = {m.value: {f"{t:g}": mean[t][m] for t in thresholds} for m in run}
     tie = lambda t: -abs(float(t) - 0.5)  # noqa: E731  equal IoUs: the threshold nearer 0.5
     best = {m: float(max(v, key=lambda k: (v[k], tie(k)))) for m, v in table.items()}
+    name = lambda r: "trained" if r is None else f"{r:g}"  # noqa: E731
     blend: dict[str, dict[str, dict[str, float]]] = {}
-    for (t, r), per in ((k, p) for k, p in mean.items() if isinstance(k, tuple)):
+    timing: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for key, per in ((k, p) for k, p in mean.items() if isinstance(k, tuple)):
         for m, v in per.items():
-            blend.setdefault(m.value, {}).setdefault(f"{r:g}", {})[f"{t:g}"] = v
+            if len(key) == 2:
+                blend.setdefault(m.value, {}).setdefault(name(key[1]), {})[f"{key[0]:g}"] = v
+            else:
+                by_d = timing.setdefault(m.value, {}).setdefault(name(key[1]), {})
+                by_d.setdefault(f"{key[2]:g}", {})[f"{key[0]:g}"] = v
     best_blend: dict[str, float | str] = {}
+    best_timing: dict[str, float] = {}
+    number = lambda r: r if r == "trained" else float(r)  # noqa: E731
     for m, by_r in blend.items():
         by_r["trained"] = table[m]
+        if m in timing:  # the prior weight, the timing weight and the threshold together
+            by = timing[m]
+            r_b, d_b, t_b = max(((r, d, t) for r, v in by.items() for d, w in v.items()
+                                 for t in w),
+                                key=lambda k: (by[k[0]][k[1]][k[2]], k[0] == "trained",
+                                               -float(k[1]), tie(k[2])))  # fmt: skip
+            best[m], best_blend[m], best_timing[m] = float(t_b), number(r_b), float(d_b)
+            continue
         r_best, t_best = max(((r, t) for r, v in by_r.items() for t in v),
                              key=lambda rt: (by_r[rt[0]][rt[1]], rt[0] == "trained",
                                              tie(rt[1])))  # fmt: skip
         best[m] = float(t_best)
-        best_blend[m] = r_best if r_best == "trained" else float(r_best)
+        best_blend[m] = number(r_best)
     n = len(ious[thresholds[0]][run[0]]) if run else 0
     out = {"tours": [str(t) for t in tours], "questions": n, "iou": table, "best": best}
     if blend:
         out |= {"iou_blend": blend, "best_blend": best_blend}
+    if timing:
+        out |= {"iou_timing": timing, "best_timing": best_timing}
     return out
 
 
@@ -620,6 +708,17 @@ def write_prior_weights(weights: str | Path, best_blend: dict[str, float | str])
         net = LingUNet.from_checkpoint(files[Method(m)])
         set_prior_weight(net, float(r))
         net.save_checkpoint(files[Method(m)])
+
+
+def write_timing_weight(weights: str | Path, best_timing: dict[str, float]) -> None:
+    """Store Ours+temporal's calibrated instance-timing weight (`calibrate`'s
+    ``best_timing``) as ``instance_timing`` in the weights' ``pipeline.json``."""
+    path = Path(weights) / PIPELINE_FILE
+    if "Ours+temporal" not in best_timing or not path.is_file():
+        return
+    cfg = json.loads(path.read_text())
+    cfg["instance_timing"] = best_timing["Ours+temporal"]
+    path.write_text(json.dumps(cfg, indent=1))
 
 
 def write_thresholds(weights: str | Path, best: dict[str, float]) -> None:

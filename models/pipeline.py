@@ -11,7 +11,9 @@ to a frame's pixels.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import os
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -21,6 +23,7 @@ import torch
 
 from models._checkpoint import config_from_dict
 from models.encoder import EncoderConfig, RGBDEncoder
+from models.instances import timing_penalty
 from models.lingunet import LingUNet, LingUNetConfig, decoder_prior_logits
 from models.memory import GROW_BLOCK_CELLS, MemoryConfig, SceneMemory, SceneMemoryModel
 from models.projection import (
@@ -31,11 +34,18 @@ from models.projection import (
     project,
     valid_extent,
 )
-from models.question import QuestionEncoder, question_category_ids
+from models.question import QuestionEncoder, parse_question, question_category_ids
 from models.temporal import N_SEGMENTS
 from storage.conventions import CELL_M, Intrinsics, MapGeometry
 
-__all__ = ["Frames", "OutputSpace", "Pipeline", "PipelineConfig", "egocentric_lookup"]
+__all__ = [
+    "Frames",
+    "OutputSpace",
+    "Pipeline",
+    "PipelineConfig",
+    "egocentric_lookup",
+    "native_bf16",
+]
 
 # The fast answer path works on the observed cells' bounding box grown by this margin (beyond
 # the LingUNet's reach into unobserved, all-zero memory), its corner on the 2**levels lattice so
@@ -50,6 +60,21 @@ CHECKPOINT_FILES = {
     "question_encoder": "question.safetensors",
 }
 PIPELINE_FILE = "pipeline.json"
+
+
+@functools.cache
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX, as oneDNN reports it): the
+    fast path's autocast. Elsewhere bf16 is emulated and an answer was measured 11x slower than
+    in fp32 (a 2-core AVX2 EPYC: 30 questions on a 450x400 map, 10.0 against 0.85 s), so the
+    fast path keeps fp32 there. ``EMQA_BF16=0|1`` overrides the check."""
+    forced = os.environ.get("EMQA_BF16")
+    if forced in ("0", "1"):
+        return forced == "1"
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 class OutputSpace(StrEnum):
@@ -78,6 +103,9 @@ class PipelineConfig:
     # the LingUNet also reads the memory decoder's class probabilities (after the memory and
     # temporal channels; `SceneMemoryModel.class_probs`)
     semantic_input: bool = False
+    # weight of `models.instances.timing_penalty` in a first / last answer's logit (0: off);
+    # read only with the temporal features (Ours+temporal), picked by `emqa calibrate`
+    instance_timing: float = 0.0
 
     def head_channels(self, mem_dim: int, num_classes: int) -> int:
         """The LingUNet's input channels: memory [+ temporal] [+ classes]."""
@@ -165,9 +193,10 @@ class Pipeline:
         self.set_fast(True)
 
     def set_fast(self, fast: bool) -> Pipeline:
-        """The fast path (default): bf16 autocast and channels_last for the encoder and the
-        LingUNet, the LingUNet's question-independent encoder cached per memory version, and
-        only the observed part of the map decoded. ``False``: the plain reference path (fp32,
+        """The fast path (default): bf16 autocast (where the CPU computes bf16 natively,
+        `native_bf16`; fp32 elsewhere) and channels_last for the encoder and the LingUNet, the
+        LingUNet's question-independent encoder cached per memory version, and only the
+        observed part of the map decoded. ``False``: the plain reference path (fp32,
         the whole map through the LingUNet for each call), for `emqa bench` and comparisons."""
         self.fast = fast
         fmt = torch.channels_last if fast else torch.contiguous_format
@@ -176,7 +205,7 @@ class Pipeline:
         return self
 
     def _autocast(self) -> torch.autocast:
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.fast)
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.fast and native_bf16())
 
     # -- building -------------------------------------------------------------------------
     @classmethod
@@ -310,11 +339,42 @@ class Pipeline:
             raise ValueError("a LingUNet with a decoder prior needs the decoded map")
         return log_odds[question_category_ids(questions)].float()
 
+    @property
+    def uses_timing(self) -> bool:
+        """Whether answers add the instance timing (`models.instances`)."""
+        return self.cfg.use_temporal and self.cfg.instance_timing != 0.0
+
+    def timing_logits(
+        self,
+        state: SceneMemory,
+        questions: list[str],
+        labels: torch.Tensor,
+        box: tuple[int, int, int, int] | None = None,
+    ) -> torch.Tensor | None:
+        """(Q, rows, cols) float32 ``instance_timing`` times each question's
+        `timing_penalty` (0 for spatial questions) on the decoded map ``labels`` (rows, cols)
+        (the memory decoder's argmax, 0 off the observed cells; ``box``: its rows and columns,
+        as `memory_input`); None when this pipeline does not use the instance timing."""
+        if not self.uses_timing:
+            return None
+        g, t = state.geom, state.temporal
+        r0, r1, c0, c1 = box or (0, g.rows, 0, g.cols)
+        bits = t.bits.reshape(g.rows, g.cols, -1)[r0:r1, c0:c1]
+        lab = labels.cpu().numpy()
+        out = torch.zeros(len(questions), r1 - r0, c1 - c0)
+        cats = question_category_ids(questions).tolist()
+        for i, (text, cat) in enumerate(zip(questions, cats, strict=True)):
+            kind = parse_question(text).type
+            pen = timing_penalty(lab == cat, bits, t.shift, t.n_frames, kind)
+            out[i] = torch.from_numpy(pen)
+        return out * self.cfg.instance_timing
+
     def _answer_encoding(self, state: SceneMemory):
-        """(box, LingUNet encoder levels, observed crop, the decoded map's log-odds or None)
-        for this version of the memory, computed once and kept in ``state.cache``; None when
+        """(box, LingUNet encoder levels, observed crop, the decoded map's log-odds or None,
+        its labels when the answers use the instance timing or None) for this version of the
+        memory, computed once and kept in ``state.cache``; None when
         nothing was observed."""
-        key = (state.temporal.n_frames, state.geom, self.fast)
+        key = (state.temporal.n_frames, state.geom, self.fast, self.uses_timing)
         slot = ("answer", id(self.lingunet))  # pipelines sharing a memory keep their own
         hit = state.cache.get(slot)
         if hit is not None and hit[0] == key:
@@ -334,10 +394,13 @@ class Pipeline:
         x = self.memory_input(state, box).contiguous(memory_format=torch.channels_last)
         with self._autocast():
             enc = self.lingunet.encode(x)
-        odds = None
+        odds, labels = None, None
         if self.lingunet.config.decoder_prior:  # kept as the encoding (bf16: 26 MB at 1000^2)
             odds = decoder_prior_logits(self.class_probs(state, box)).to(enc[0].dtype)
-        value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float(), odds)
+        if self.uses_timing:  # the decoded map, 0 off the observed cells
+            probs = self.class_probs(state, box)[0] if odds is None else odds
+            labels = probs.argmax(0) * obs[box[0] : box[1], box[2] : box[3]]
+        value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float(), odds, labels)
         state.cache[slot] = (key, value)
         return value
 
@@ -363,10 +426,14 @@ class Pipeline:
         q = self._question_embeddings(questions)  # (Q, q_dim)
         if not self.fast:  # the reference: the whole map, fp32, nothing kept
             odds = None
-            if self.lingunet.config.decoder_prior:
-                odds = decoder_prior_logits(self.class_probs(state))
+            if self.lingunet.config.decoder_prior or self.uses_timing:
+                decoded = self.class_probs(state)
+                odds = decoder_prior_logits(decoded)
             prior = self.answer_priors(odds, questions)
             logits = self.lingunet.answer_batch(self.memory_input(state), q, prior)
+            if self.uses_timing:
+                labels = decoded[0].argmax(0) * state.observed_map()
+                logits = logits + self.timing_logits(state, questions, labels)
             probs = torch.sigmoid(logits)
             return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)
         g = state.geom
@@ -376,11 +443,15 @@ class Pipeline:
         prep = self._answer_encoding(state)
         if prep is None:
             return out
-        (r0, r1, c0, c1), enc, obs, odds = prep
+        box, enc, obs, odds, labels = prep
+        r0, r1, c0, c1 = box
         prior = self.answer_priors(odds, questions)
         with self._autocast():
             logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0), taps=True, prior=prior)
-        out[:, r0:r1, c0:c1] = torch.sigmoid(logits.float()) * obs
+        logits = logits.float()
+        if labels is not None:
+            logits = logits + self.timing_logits(state, questions, labels, box)
+        out[:, r0:r1, c0:c1] = torch.sigmoid(logits) * obs
         return out
 
     def answer(

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from models.memory import SceneMemory
-from models.pipeline import Pipeline
+from models.pipeline import Pipeline, native_bf16
 from models.temporal import TemporalState
 from service._local_server import local_server
 from service._plot import line_chart
@@ -306,7 +306,8 @@ def run_bench(
     n_in = fast["curve"][-1][0]
     half = next(s for n, s in fast["curve"] if n >= n_in // 2)
     result = {
-        "machine": {**_machine(), "dtype": "bfloat16 autocast (fast), float32 (reference)"},
+        "machine": {**_machine(), "dtype": ("bfloat16 autocast" if native_bf16() else "float32")
+                    + " (fast), float32 (reference)"},
         "tour": {
             "frames": len(frames),
             "width": frames[0].intr.width,

@@ -125,7 +125,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     import tempfile
 
-    from models.evaluate import calibrate, tour_files, write_prior_weights, write_thresholds
+    from models.evaluate import (
+        calibrate,
+        tour_files,
+        write_prior_weights,
+        write_thresholds,
+        write_timing_weight,
+    )
 
     weights = Path(args.weights) if args.weights else Path(__file__).parents[1] / "weights"
     with tempfile.TemporaryDirectory(prefix="emqa-cal-") as tmp:
@@ -138,7 +144,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if args.write:
         write_thresholds(weights, result["best"])
         write_prior_weights(weights, result.get("best_blend", {}))
-        sys.stderr.write(f"wrote the thresholds (and decoder-prior weights) to {weights}\n")
+        write_timing_weight(weights, result.get("best_timing", {}))
+        sys.stderr.write(f"wrote the thresholds (decoder-prior and timing weights) to {weights}\n")
     return 0
 
 
@@ -584,8 +591,9 @@ def _parser() -> argparse.ArgumentParser:
     ce.add_argument("--json", default=None, help="also write the result here")
     ce.set_defaults(func=_cmd_ceilings)
 
-    cal = sub.add_parser("calibrate", help="answer thresholds (and decoder-prior weights) "
-                         "from whole val tours")
+    cal = sub.add_parser(
+        "calibrate", help="answer thresholds, decoder-prior and timing weights from val tours"
+    )
     cal.add_argument("--split", choices=("train", "val", "test"), default="val")
     cal.add_argument("--houses", type=int, default=2)
     cal.add_argument("--seed-base", type=int, default=500)

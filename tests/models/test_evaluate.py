@@ -269,6 +269,43 @@ def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(tiny
     assert torch.equal(LingUNet.from_checkpoint(tmp_path / "lingunet.safetensors").prior_mix, mix)
 
 
+def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(tiny_tour,
+                                                                        tmp_path) -> None:
+    """test that with timing_weights the sweep scores each (threshold, prior weight, timing
+    weight) for the decoder-prior head with temporal features only (the blend as loaded too),
+    that it restores the pipeline's config, and that calibrate's choice is written to
+    pipeline.json, where the pipeline reads it."""
+    import json
+
+    from models._evalmodels import load_models
+    from models.evaluate import evaluate_tour, write_timing_weight
+    from models.lingunet import LingUNet
+    from models.pipeline import Pipeline
+
+    models = load_models(None, random_init=True, sizes=TINY_SIZES)
+    for m in (Method.OURS_TEMPORAL, Method.OURS):
+        head = models.heads[m]
+        head.lingunet = LingUNet(replace(head.lingunet.config, decoder_prior=True)).eval()
+    before = models.heads[Method.OURS_TEMPORAL].cfg
+    methods = [Method.OURS_TEMPORAL, Method.OURS]
+    got = evaluate_tour(tiny_tour, models, methods, sweep=(0.3,), prior_weights=(1.0,),
+                        timing_weights=(0.0, 100.0))  # fmt: skip
+    assert set(got) == {0.3, (0.3, 1.0), (0.3, None, 0.0), (0.3, None, 100.0), (0.3, 1.0, 0.0),
+                        (0.3, 1.0, 100.0)}  # fmt: skip
+    assert set(got[(0.3, 1.0)]) == set(methods)
+    assert set(got[(0.3, 1.0, 100.0)]) == {Method.OURS_TEMPORAL}
+    assert got[(0.3, None, 0.0)][Method.OURS_TEMPORAL] == got[0.3][Method.OURS_TEMPORAL]
+    assert models.heads[Method.OURS_TEMPORAL].cfg == before
+    (tmp_path / "pipeline.json").write_text(json.dumps({"use_temporal": True}))
+    write_timing_weight(tmp_path, {"Ours+temporal": 20.0})
+    assert json.loads((tmp_path / "pipeline.json").read_text())["instance_timing"] == 20.0
+    pipe = models.heads[Method.OURS_TEMPORAL]
+    pipe.save_dir(tmp_path / "w")
+    cfg = json.loads((tmp_path / "w" / "pipeline.json").read_text()) | {"instance_timing": 20.0}
+    (tmp_path / "w" / "pipeline.json").write_text(json.dumps(cfg))
+    assert Pipeline.from_dir(tmp_path / "w").uses_timing
+
+
 def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny_tour) -> None:
     """test that `emqa ceilings` scores the ground-truth map's category cells as computed here,
     and that its latest-frame projection of the true pixel classes equals EgoSemSegMap fed

@@ -109,21 +109,24 @@ def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> Non
     assert len(pipe._q_cache) <= 3
 
 
-@pytest.mark.parametrize(("last_row", "semantic", "prior"),
-                         [(76, False, False), (77, False, False), (77, True, False),
-                          (77, False, True)])  # fmt: skip
+@pytest.mark.parametrize(("last_row", "semantic", "prior", "timing"),
+                         [(76, False, False, False), (77, False, False, False),
+                          (77, True, False, False), (77, False, True, False),
+                          (77, False, True, True), (76, False, False, True)])  # fmt: skip
 def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, semantic: bool,
-                                                                prior: bool,
+                                                                prior: bool, timing: bool,
                                                                 monkeypatch) -> None:  # fmt: skip
     """test that, bf16 aside, decoding only the observed box changes no probability, whether
     the box's raw size is odd or even (the half-resolution logits must be upsampled by exactly 2
     on both paths; an odd box once moved the answers' edges), also with the decoded classes as
-    input or as the answers' prior (decoded on the box, they must equal the whole map's)."""
+    input or as the answers' prior (decoded on the box, they must equal the whole map's), and
+    with the instance timing (its instances found on the box as on the whole map)."""
     from dataclasses import replace
 
     from models.lingunet import LingUNet
     from models.memory import SceneMemory
     from models.temporal import TemporalState
+    from storage.conventions import CATEGORIES
 
     monkeypatch.setattr(Pipeline, "_autocast", lambda self: torch.autocast("cpu", enabled=False))
     torch.manual_seed(3)
@@ -146,6 +149,25 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     bits[flat] = torch.randint(1, 255, (int(flat.sum()), bits.shape[1]), dtype=torch.uint8)
     state.temporal = TemporalState(bits, 2, 100)
     qs = ["where is my couch?", "where did you first see the bed?"]
+    if timing:  # 10x10 blocks, each one feature and seen at its own time: instances
+        blocks = torch.rand(20, 20, state.features.shape[1]) * 2 - 1
+        feat = blocks.repeat_interleave(10, 0).repeat_interleave(10, 1)  # (200, 200, C)
+        state.features[flat] = feat.reshape(200 * 200, -1)[flat]
+        when = torch.arange(400).reshape(20, 20).repeat_interleave(10, 0)
+        when = when.repeat_interleave(10, 1).reshape(-1) % 100  # (cells,) frame of its block
+        bits.zero_()
+        bits[torch.arange(len(bits)), when // 8] = (1 << (when % 8)).to(torch.uint8)
+        bits[~flat] = 0
+        state.temporal = TemporalState(bits, 0, 100)
+        decoded = pipe.class_probs(state)[0].argmax(0)[obs].unique().tolist()
+        cats = [CATEGORIES[k - 1] for k in decoded if k > 0]
+        assert len(cats) >= 2
+        qs += [f"where did you {w} see the {c}?" for w in ("first", "last") for c in cats]
+        untimed = pipe.answer_many(state, qs)
+        pipe.cfg = replace(pipe.cfg, instance_timing=50.0)
     fast = pipe.answer_many(state, qs)
     ref = pipe.set_fast(False).answer_many(state, qs)
     assert torch.allclose(fast, ref, atol=1e-5), (fast - ref).abs().max()
+    if timing:
+        assert torch.equal(fast[0], untimed[0])  # a spatial question: no timing
+        assert not torch.allclose(fast[2:], untimed[2:])
