@@ -28,8 +28,8 @@ from sim.questions import SEEN_FRACTION
 
 __all__ = ["DILATE_CELLS", "MIN_INSTANCE_CELLS", "instance_times", "timing_penalty"]
 
-DILATE_CELLS = 2  # 4 cm: gaps in a decoded object closed before it is called one instance
-MIN_INSTANCE_CELLS = 50  # 0.02 m^2: smaller components are decoding noise, never the answer
+DILATE_CELLS = 1  # gaps of up to 2 cells (4 cm) in a decoded object do not split it
+MIN_INSTANCE_CELLS = 200  # 0.08 m^2: smaller components are decoding noise, never answers
 
 
 def instance_times(

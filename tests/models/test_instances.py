@@ -53,6 +53,7 @@ def test_a_fragmented_object_is_one_instance() -> None:
     bits = torch.full((20, 40, 8), 1, dtype=torch.uint8)
     assert len(instance_times(mask, bits, 0, 10)[1]) == 2
     assert len(instance_times(mask, bits, 0, 10, dilate=0)[1]) == 3
+    assert len(instance_times(mask, bits, 0, 10, dilate=4)[1]) == 1
 
 
 @pytest.mark.parametrize("kind", [QuestionType.FIRST, QuestionType.LAST])
@@ -61,8 +62,8 @@ def test_the_penalty_spares_the_first_or_last_instance_only(kind: QuestionType) 
     was last seen (a first one: how long after the earliest it was first seen), as a fraction
     of the tour, that an instance too small to be one is never chosen, and that spatial
     questions are untouched."""
-    bits = _bits([(A, [3, 4]), (B, [10, 40]), (C, [50])])  # C: 9 cells, under 50: not a candidate
-    pen = timing_penalty(_mask(), bits, 1, 120, kind)
+    bits = _bits([(A, [3, 4]), (B, [10, 40]), (C, [50])])  # C: 9 cells: not a candidate
+    pen = timing_penalty(_mask(), bits, 1, 120, kind, min_cells=50)
     if kind is QuestionType.LAST:  # B, last seen at frame 80, is the answer
         assert (pen[B] == 0).all() and np.allclose(pen[A], (8 - 80) / 120)
         assert (pen[C] == 0).all()  # seen later than B: clipped at 0, not chosen
