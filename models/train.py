@@ -41,7 +41,7 @@ from models.lingunet import LingUNet, LingUNetConfig, decoder_prior_logits
 from models.losses import masked_cross_entropy, sigmoid_focal_loss
 from models.memory import MemoryConfig, SceneMemory, SceneMemoryModel
 from models.metrics import mask_scores
-from models.pipeline import PipelineConfig
+from models.pipeline import PipelineConfig, native_bf16
 from models.projection import project
 from models.question import QuestionEncoder, question_category_ids
 from sim.groundtruth import observed_cells
@@ -188,7 +188,9 @@ def _houses(
 
 
 def _autocast() -> torch.autocast:
-    return torch.autocast("cpu", dtype=torch.bfloat16)
+    """bf16 where the CPU computes it natively (the shipped runs: AMX); fp32 elsewhere, where
+    emulated bf16 is several times slower (`models.pipeline.native_bf16`)."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16())
 
 
 # --- stage 1: encoder -----------------------------------------------------------------------
