@@ -331,9 +331,8 @@ def evaluate_tour(
                 for m in timed:
                     models.heads[m].cfg = cfgs[m]
         return out
-    preds = _topdown_predictions(
-        models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer
-    )
+    got = _topdown_outputs(models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer)
+    preds = {m: _binarise(o, None, state, gt) for m, o in got.items()}
     scores = score_tour(
         lambda: _reporting(read_frames(path), progress, f"{label} egocentric", n_frames),
         gt,
@@ -482,23 +481,6 @@ def _binarise(
     if got.on_memory:
         pred = to_grid(pred, state.geom, gt.geom)
     return pred.astype(bool) & gt.observed_map
-
-
-def _topdown_predictions(
-    models: Models,
-    methods: Sequence[Method],
-    state: SceneMemory,
-    gt: GroundTruth,
-    texts: list[str],
-    q_emb: dict[Method, torch.Tensor],
-    semseg: EgoSemSegMap | None,
-    stitched: dict[Method, torch.Tensor],
-    cfg: EvalConfig,
-    timer: _Timer,
-) -> dict[Method, np.ndarray]:
-    """(Q, rows, cols) bool answers on the ground-truth grid, observed cells only."""
-    got = _topdown_outputs(models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer)
-    return {m: _binarise(o, None, state, gt) for m, o in got.items()}
 
 
 # the decoder-prior weights `calibrate` tries, as ratios to each head's own-logit weight
