@@ -359,8 +359,8 @@ def set_prior_weight(net: LingUNet, ratio: float) -> torch.Tensor:
 
 
 def set_timing_weight(pipe: Pipeline, weight: float) -> None:
-    """Set a pipeline's ``instance_timing`` (`models.instances`), its cached answers dropped
-    with it (`Pipeline._answer_encoding` keys on whether it is used)."""
+    """Set a pipeline's ``instance_timing`` (`models.instances`); the weight applies at answer
+    time, and `Pipeline._answer_encoding` keys its cache on whether the timing is used."""
     pipe.cfg = dataclasses.replace(pipe.cfg, instance_timing=float(weight))
 
 

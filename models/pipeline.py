@@ -34,7 +34,12 @@ from models.projection import (
     project,
     valid_extent,
 )
-from models.question import QuestionEncoder, parse_question, question_category_ids
+from models.question import (
+    QuestionEncoder,
+    QuestionType,
+    parse_question,
+    question_category_ids,
+)
 from models.temporal import N_SEGMENTS
 from storage.conventions import CELL_M, Intrinsics, MapGeometry
 
@@ -365,8 +370,9 @@ class Pipeline:
         cats = question_category_ids(questions).tolist()
         for i, (text, cat) in enumerate(zip(questions, cats, strict=True)):
             kind = parse_question(text).type
-            pen = timing_penalty(lab == cat, bits, t.shift, t.n_frames, kind)
-            out[i] = torch.from_numpy(pen)
+            if kind is not QuestionType.SPATIAL:  # spatial questions: no penalty
+                pen = timing_penalty(lab == cat, bits, t.shift, t.n_frames, kind)
+                out[i] = torch.from_numpy(pen)
         return out * self.cfg.instance_timing
 
     def _answer_encoding(self, state: SceneMemory):
@@ -428,6 +434,7 @@ class Pipeline:
             odds = None
             if self.lingunet.config.decoder_prior or self.uses_timing:
                 decoded = self.class_probs(state)
+            if self.lingunet.config.decoder_prior:
                 odds = decoder_prior_logits(decoded)
             prior = self.answer_priors(odds, questions)
             logits = self.lingunet.answer_batch(self.memory_input(state), q, prior)
