@@ -9,7 +9,10 @@ the existing cells, so a cell keeps its world position and contents.
 `SceneMemoryModel` holds the learnt parts: one ``GRUCell(feat_dim -> mem_dim)`` shared by every
 cell, weights U(-0.01, 0.01) as SMNet, updating only the cells a frame observed (the winning
 pixel's feature is the input, the cell's memory the hidden state), and SMNet's top-down decoder
-(a 7x7 conv then 3x3 convs with BN + ReLU, 1x1 to the 13 classes), slimmed by default.
+(a 7x7 conv then 3x3 convs with BN + ReLU, 1x1 to the 13 classes), slimmed by default, with
+an optional top-down context branch (`MemoryConfig.context_widths`): SMNet's decoder sees a few
+cells around each cell; the branch, a bias-free U-Net over the memory, lets a cell's class depend
+on the shape of what surrounds it over a metre or more (a bed's rectangle, a sofa's outline).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from models.projection import Projection
 from models.temporal import N_SEGMENTS, TemporalState
 from storage.conventions import CELL_M, NUM_CLASSES, MapGeometry
 
-__all__ = ["GROW_BLOCK_CELLS", "MemoryConfig", "SceneMemory", "SceneMemoryModel"]
+__all__ = ["GROW_BLOCK_CELLS", "ContextBranch", "MemoryConfig", "SceneMemory", "SceneMemoryModel"]
 
 GROW_BLOCK_CELLS = 50  # 1 m at 0.02 m cells
 
@@ -231,7 +234,9 @@ class MemoryConfig:
     """feat_dim: egocentric feature channels in; mem_dim: memory channels; decoder_widths: the
     decoder's conv widths (SMNet: 128, 64, 48, 48), the first with a ``first_kernel`` kernel;
     batch_norm: BN after each conv as SMNet (False: conv biases only, so a cell's class does not
-    depend on how much unobserved map a batch happened to hold, which BN's batch statistics do)."""
+    depend on how much unobserved map a batch happened to hold, which BN's batch statistics do);
+    context_widths: the context branch's widths, one stride-2 level each (empty: none), see
+    `ContextBranch`."""
 
     feat_dim: int = 64
     mem_dim: int = 64
@@ -239,6 +244,50 @@ class MemoryConfig:
     first_kernel: int = 7
     num_classes: int = NUM_CLASSES
     batch_norm: bool = True
+    context_widths: tuple[int, ...] = ()
+
+
+class ContextBranch(nn.Module):
+    """Top-down context for the memory decoder: a U-Net over the memory (per level a stride-2
+    3x3 conv and a 3x3 conv, ReLU after each; back up by 2x2 transposed convs with additive
+    skips), whose full-resolution output is added to the decoder's last hidden layer.
+
+    No biases anywhere, so an all-zero (never observed) region of the memory stays exactly
+    zero through the branch: a crop holding every observed cell, its corner on the
+    ``2 ** levels`` lattice, gives the whole map's values whatever the branch's reach (the fast
+    answer path decodes such a crop). The last transposed conv starts at zero, so a decoder
+    that gains the branch computes what it did before."""
+
+    def __init__(self, cin: int, widths: tuple[int, ...], out: int) -> None:
+        super().__init__()
+        self.down = nn.ModuleList()
+        c = cin
+        for w in widths:
+            self.down.append(nn.Sequential(
+                nn.Conv2d(c, w, 3, 2, 1, bias=False), nn.ReLU(True),
+                nn.Conv2d(w, w, 3, 1, 1, bias=False), nn.ReLU(True)))  # fmt: skip
+            c = w
+        outs = (out, *widths[:-1])
+        self.up = nn.ModuleList(
+            nn.ConvTranspose2d(widths[i], outs[i], 2, 2, bias=False) for i in range(len(widths))
+        )
+        nn.init.zeros_(self.up[0].weight)
+
+    @property
+    def levels(self) -> int:
+        return len(self.down)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = [x]
+        for d in self.down:
+            skips.append(d(skips[-1]))
+        h = skips.pop()
+        for i in reversed(range(self.levels)):
+            s = skips.pop()
+            h = self.up[i](h)[..., : s.shape[-2], : s.shape[-1]]
+            if i:  # the full-resolution output is added to the decoder's hidden layer
+                h = torch.relu(h + s)
+        return h
 
 
 class SceneMemoryModel(nn.Module, Checkpointable):
@@ -263,6 +312,9 @@ class SceneMemoryModel(nn.Module, Checkpointable):
             cin = w
         layers.append(nn.Conv2d(cin, cfg.num_classes, 1))
         self.decoder = nn.Sequential(*layers)
+        self.context = (
+            ContextBranch(cfg.mem_dim, cfg.context_widths, cin) if cfg.context_widths else None
+        )
 
     def step(
         self, state: SceneMemory, proj: Projection, quant: int = 0, gate_m: float | None = None
@@ -331,12 +383,16 @@ class SceneMemoryModel(nn.Module, Checkpointable):
 
     def decode(self, memory_map: torch.Tensor) -> torch.Tensor:
         """memory_map: (B, mem_dim, H, W) -> top-down class logits (B, num_classes, H, W)."""
-        return self.decoder(memory_map)
+        if self.context is None:
+            return self.decoder(memory_map)
+        hidden = self.decoder[:-1](memory_map) + self.context(memory_map)
+        return self.decoder[-1](hidden)
 
     def class_probs(self, memory_map: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
         """The decoded map as the LingUNet's semantic input: (B, num_classes, H, W) softmax
         probabilities, zero on unobserved cells (``observed``: (B, H, W) or (H, W) bool), so a
-        crop holding every observed cell with a margin of at least the decoder's reach (4
-        cells) gives the whole map's values."""
-        probs = torch.softmax(self.decoder(memory_map).float(), dim=1)
+        crop holding every observed cell with a margin of at least the local decoder's reach (4
+        cells; the context branch's is unbounded, but it maps zeros to zeros: its corner on the
+        branch's lattice) gives the whole map's values."""
+        probs = torch.softmax(self.decode(memory_map).float(), dim=1)
         return probs * observed.reshape(-1, 1, *observed.shape[-2:]).to(probs.dtype)

@@ -7,6 +7,10 @@ Stages (each resumable: its state is saved every few minutes under ``OUT/.train/
    CE masked by the observed cells against the ground-truth top-down map; after
    ``MEMORY_DECODER_FROM_MINUTES`` the GRU is frozen and the decoder alone trains on memories
    built once, of short tours and of the qa stage's longer windows.
+   ``context``: the memory decoder gains its top-down context branch
+   (`models.memory.ContextBranch`, zero at first, so it starts as the memory stage's decoder)
+   and trains with it on the same kind of memories, the GRU frozen (so the qa heads, which read
+   the GRU states, keep their inputs; they read the decoded map through their decoder prior).
 3. ``qa``: LingUNet + question LSTM on the short tours' questions, focal loss (gamma 2), Adam
    lr 2e-4, weight decay 4e-4, gradient accumulation 4 (the appendix); three heads trained side by
    side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly. After
@@ -51,7 +55,7 @@ from storage.conventions import NUM_CLASSES
 __all__ = ["STAGES", "train"]
 
 log = logging.getLogger(__name__)
-STAGES = ("encoder", "memory", "qa", "egobuffer")
+STAGES = ("encoder", "memory", "context", "qa", "egobuffer")
 SAVE_EVERY_S = 180.0
 SHORT_LEN = 20
 # answer thresholds tried on the val short tours; the best one ships with each head
@@ -64,6 +68,10 @@ MEMORY_DECODER_FROM_MINUTES = 20.0
 QA_LONG_FROM_MINUTES = 25.0
 # the decoder-prior heads' blend weights (`LingUNetConfig.decoder_prior`) learn this much faster
 MIX_LR_FACTOR = 50.0
+# the memory decoder's context branch (`MemoryConfig.context_widths`) and the windows its stage
+# trains on besides the short tours and QA_LONG_WINDOWS: (steps, crop cells)
+CONTEXT_WIDTHS = (32, 64, 96)
+CONTEXT_EXTRA_WINDOWS = ((800, 512),)
 # the memories' height gate (`PipelineConfig.height_gate_m`), written into pipeline.json
 HEIGHT_GATE_M = 0.05
 
@@ -416,46 +424,128 @@ def train_memory(
     if not st.done():  # the decoder phase
         st.maybe_save(mods, force=True)
         model.gru.requires_grad_(False)
-        cache = []
-        drng = np.random.default_rng(seed + 100)
-        t_build = time.perf_counter()
-        for i, f in enumerate(tour_files(data / "train")[:houses_for_cache]):
-            house = load_house(f, observed=False)
-            if pose_noise != "none":
-                house.with_pose_noise(pose_noise, seed + i)
-            cache += _decoder_samples(house, encoder, model, drng, 10, pcfg)
-            for length, size in QA_LONG_WINDOWS:
-                cache += _decoder_samples(house, encoder, model, drng, 1, pcfg, length, size)
-            say(f"memory: decoder phase, memories of house {i + 1}: {len(cache)} windows")
-        st.uncount(time.perf_counter() - t_build)  # the budget counts training only
         for group in opt.param_groups:
             group["lr"] = decoder_lr
-        while not st.done():
-            for k in drng.permutation(len(cache)):
-                fmap, sem, obs = cache[k]
-                if drng.random() < 0.5:
-                    fmap, sem, obs = fmap.flip(-1), sem.flip(-1), obs.flip(-1)
-                logits = model.decode(fmap.float())
-                loss = masked_cross_entropy(logits, sem, obs)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                losses.append(loss.item())
-                decoder_steps += 1
-                if st.tick(mods, {"loss": losses}, 20):
-                    break
-    st.maybe_save(mods, force=True)
-    model.eval()
-    model.save_checkpoint(out / "memory.safetensors")
-    val = load_house(tour_files(data / "val")[0], observed=False)
-    quality = _eval_memory(encoder, model, val, pcfg)
-    quality["long_windows"] = _eval_memory(encoder, model, val, pcfg, 2, 400, 512)
-    say(f"memory done: {quality}")
+        decoder_steps = _train_decoder(
+            st, mods, data, encoder, pcfg, seed, pose_noise, houses_for_cache, losses
+        )
+    quality = _finish_memory(st, mods, data, encoder, pcfg)
     return {
         "steps": st.step,
         "minutes": round(st.elapsed_s / 60, 1),
         "decoder_steps": decoder_steps,
         "decoder_from_minutes": decoder_from_minutes,
+        "val": quality,
+        "final_loss": float(np.mean(losses[-20:])) if losses else None,
+    }
+
+
+def _train_decoder(
+    st: _Stage, mods: dict, data: Path, encoder, pcfg: PipelineConfig, seed: int,
+    pose_noise: str, houses: int, losses: list[float], extra_windows: tuple = (),
+    dihedral: bool = False,
+) -> int:  # fmt: skip
+    """Train ``mods["model"]``'s decoder (the GRU frozen) on memories built once: 10 short
+    tours and one window each of QA_LONG_WINDOWS and ``extra_windows`` from each of the first
+    ``houses`` train houses, mirrored at random (``dihedral``: any of the 8 flips and quarter
+    turns of the map), until the stage's budget is spent. Returns the steps taken."""
+    model, opt = mods["model"], mods["opt"]
+    cache = []
+    drng = np.random.default_rng(seed + 100)
+    t_build = time.perf_counter()
+    for i, f in enumerate(tour_files(data / "train")[:houses]):
+        house = load_house(f, observed=False)
+        if pose_noise != "none":
+            house.with_pose_noise(pose_noise, seed + i)
+        cache += _decoder_samples(house, encoder, model, drng, 10, pcfg)
+        for length, size in (*QA_LONG_WINDOWS, *extra_windows):
+            cache += _decoder_samples(house, encoder, model, drng, 1, pcfg, length, size)
+        st.say(f"{st.name}: decoder memories of house {i + 1}: {len(cache)} windows")
+    st.uncount(time.perf_counter() - t_build)  # the budget counts training only
+    if not cache:
+        raise ValueError(f"{data / 'train'}: no tour of at least {SHORT_LEN} frames to train on")
+    steps = 0
+    while not st.done():
+        for k in drng.permutation(len(cache)):
+            fmap, sem, obs = cache[k]
+            if drng.random() < 0.5:
+                fmap, sem, obs = fmap.flip(-1), sem.flip(-1), obs.flip(-1)
+            if dihedral and drng.random() < 0.5:
+                fmap, sem, obs = fmap.flip(-2), sem.flip(-2), obs.flip(-2)
+            if dihedral and drng.random() < 0.5:
+                fmap, sem, obs = (x.transpose(-1, -2) for x in (fmap, sem, obs))
+            logits = model.decode(fmap.float())
+            loss = masked_cross_entropy(logits, sem, obs)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+            steps += 1
+            if st.tick(mods, {"loss": losses}, 20):
+                break
+    return steps
+
+
+def _finish_memory(st: _Stage, mods: dict, data: Path, encoder, pcfg: PipelineConfig) -> dict:
+    """Save the stage's state and ``memory.safetensors``; the decoded map's quality on the val
+    house's short tours and 400-step windows."""
+    model = mods["model"]
+    st.maybe_save(mods, force=True)
+    model.eval()
+    model.save_checkpoint(st.out / "memory.safetensors")
+    val = load_house(tour_files(data / "val")[0], observed=False)
+    quality = _eval_memory(encoder, model, val, pcfg)
+    quality["long_windows"] = _eval_memory(encoder, model, val, pcfg, 2, 400, 512)
+    st.say(f"{st.name} done: {quality}")
+    return quality
+
+
+def train_context(
+    data: Path,
+    out: Path,
+    minutes: float,
+    say: Callable[[str], None],
+    lr: float = 3e-4,
+    context_lr: float = 1e-3,
+    seed: int = 3,
+    pose_noise: str = "none",
+    houses_for_cache: int = 12,
+) -> dict:
+    """The memory decoder with its context branch (`CONTEXT_WIDTHS`), the GRU frozen: the
+    memory stage's decoder phase on more windows (`CONTEXT_EXTRA_WINDOWS`), with all 8 flips
+    and quarter turns of the map, the new branch at ``context_lr``. Starts from the memory
+    stage's ``memory.safetensors`` and replaces it."""
+    st = _Stage("context", out, minutes, say)
+    torch.manual_seed(seed)
+    encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
+    base = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
+    model = SceneMemoryModel(replace(base.config, context_widths=CONTEXT_WIDTHS)).train()
+    res = model.load_state_dict(base.state_dict(), strict=False)
+    if res.unexpected_keys or any(not k.startswith("context.") for k in res.missing_keys):
+        raise RuntimeError(f"{out / 'memory.safetensors'}: not a memory model of this kind "
+                           f"({res.unexpected_keys or res.missing_keys})")  # fmt: skip
+    model.gru.requires_grad_(False)
+    opt = torch.optim.Adam([
+        {"params": list(model.decoder.parameters()), "lr": lr},
+        {"params": list(model.context.parameters()), "lr": context_lr},
+    ])  # fmt: skip
+    mods = {"model": model, "opt": opt}
+    st.resume(mods)
+    pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M)
+    t_eval = time.perf_counter()
+    val = load_house(tour_files(data / "val")[0], observed=False)
+    before = _eval_memory(encoder, base.eval(), val, pcfg)
+    st.uncount(time.perf_counter() - t_eval)
+    losses: list[float] = []
+    steps = _train_decoder(st, mods, data, encoder, pcfg, seed, pose_noise, houses_for_cache,
+                           losses, CONTEXT_EXTRA_WINDOWS, dihedral=True)  # fmt: skip
+    quality = _finish_memory(st, mods, data, encoder, pcfg)
+    return {
+        "steps": st.step,
+        "steps_this_run": steps,
+        "minutes": round(st.elapsed_s / 60, 1),
+        "context_widths": list(CONTEXT_WIDTHS),
+        "val_before": before,
         "val": quality,
         "final_loss": float(np.mean(losses[-20:])) if losses else None,
     }
@@ -821,12 +911,14 @@ def train(
     outputs = {
         "encoder": "encoder.safetensors",
         "memory": "memory.safetensors",
+        "context": "memory.safetensors",
         "qa": "lingunet.safetensors",
         "egobuffer": "egobuffer-attn/egobuffer.safetensors",
     }
     fns = {
         "encoder": train_encoder,
         "memory": train_memory,
+        "context": train_context,
         "qa": train_qa,
         "egobuffer": train_egobuffer,
     }

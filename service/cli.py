@@ -157,6 +157,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     minutes = {
         "encoder": args.encoder_minutes,
         "memory": args.memory_minutes,
+        "context": args.context_minutes,
         "qa": args.qa_minutes,
         "egobuffer": args.egobuffer_minutes,
     }
@@ -537,10 +538,13 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", required=True, help="folder with train/ and val/ tours (.mcap)")
     tr.add_argument("--out", default="weights", help="weights folder (default: weights)")
     tr.add_argument(
-        "--stage", choices=("all", "encoder", "memory", "qa", "egobuffer"), default="all"
+        "--stage",
+        choices=("all", "encoder", "memory", "context", "qa", "egobuffer"),
+        default="all",
     )
     tr.add_argument("--encoder-minutes", type=float, default=40.0)
     tr.add_argument("--memory-minutes", type=float, default=47.0)
+    tr.add_argument("--context-minutes", type=float, default=30.0)
     tr.add_argument("--qa-minutes", type=float, default=80.0)
     tr.add_argument("--egobuffer-minutes", type=float, default=15.0)
     tr.add_argument("--restart", action="store_true", help="retrain stages already trained")

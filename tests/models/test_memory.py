@@ -199,3 +199,59 @@ def test_class_probs_are_zero_off_the_observed_cells_and_a_crop_gives_the_whole_
     assert torch.allclose(p.sum(1)[0][obs], torch.ones(int(obs.sum())))
     assert torch.equal(p[0][:, ~obs], torch.zeros(13, int((~obs).sum())))
     assert torch.allclose(crop, p[..., 6:29, 8:34], atol=1e-6)
+
+
+def _with_context(widths=(8, 12)) -> SceneMemoryModel:
+    return SceneMemoryModel(
+        dataclasses.replace(TINY_MEMORY, batch_norm=False, context_widths=widths)
+    )
+
+
+def test_a_decoder_that_gains_the_context_branch_decodes_as_before() -> None:
+    """test that the context branch starts at zero: the decoder with it, loaded from one
+    without it, gives the same logits, and only the branch's parameters are new."""
+    torch.manual_seed(0)
+    plain = SceneMemoryModel(dataclasses.replace(TINY_MEMORY, batch_norm=False)).eval()
+    grown = _with_context().eval()
+    res = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not res.unexpected_keys and res.missing_keys
+    assert all(k.startswith("context.") for k in res.missing_keys)
+    x = torch.randn(1, 8, 37, 45)
+    with torch.no_grad():
+        assert torch.equal(grown.decode(x), plain.decode(x))
+
+
+def test_the_context_branch_maps_zeros_to_zeros_and_a_lattice_crop_gives_the_whole_maps() -> None:
+    """test that the bias-free branch keeps never-observed memory at exactly zero, so a crop of
+    the observed cells whose corner lies on the branch's lattice (here 4 cells) decodes as the
+    whole map however far the branch reaches (the fast answer path's crop), at odd sizes too."""
+    torch.manual_seed(1)
+    model = _with_context().eval()
+    torch.nn.init.normal_(model.context.up[0].weight, std=0.3)  # as if trained
+    with torch.no_grad():
+        hidden = model.decoder[-1].in_channels
+        assert torch.equal(model.context(torch.zeros(1, 8, 30, 31)), torch.zeros(1, hidden, 30, 31))
+        obs = torch.zeros(61, 70, dtype=torch.bool)
+        obs[21:40, 14:50] = True
+        x = torch.randn(1, 8, 61, 70) * obs
+        whole = model.class_probs(x, obs)
+        crop = model.class_probs(x[..., 16:47, 8:57], obs[16:47, 8:57])
+        assert torch.allclose(crop, whole[..., 16:47, 8:57], atol=1e-5)
+        # the branch changes the answer: the decoded map differs from the branch-less one
+        plain = model.decoder(x)
+        assert not torch.allclose(model.decode(x), plain, atol=1e-3)
+
+
+def test_context_branch_gradients_reach_every_parameter() -> None:
+    """test that the top-down CE backpropagates through the context branch to every weight
+    once its last layer is off zero (it starts at zero, as a residual branch)."""
+    model = _with_context().train()
+    torch.nn.init.normal_(model.context.up[0].weight, std=0.1)
+    x = torch.randn(1, 8, 33, 29)
+    logits = model.decode(x)
+    assert logits.shape == (1, 13, 33, 29) and torch.isfinite(logits).all()
+    loss = masked_cross_entropy(logits, torch.randint(0, 13, (1, 33, 29)), torch.ones(1, 33, 29))
+    loss.backward()
+    for n, p in model.named_parameters():
+        if not n.startswith("gru."):
+            assert p.grad is not None and p.grad.abs().sum() > 0, n
