@@ -7,10 +7,11 @@ Stages (each resumable: its state is saved every few minutes under ``OUT/.train/
    CE masked by the observed cells against the ground-truth top-down map; after
    ``MEMORY_DECODER_FROM_MINUTES`` the GRU is frozen and the decoder alone trains on memories
    built once, of short tours and of the qa stage's longer windows.
-   ``context``: the memory decoder gains its top-down context branch
-   (`models.memory.ContextBranch`, zero at first, so it starts as the memory stage's decoder)
-   and trains with it on the same kind of memories, the GRU frozen (so the qa heads, which read
-   the GRU states, keep their inputs; they read the decoded map through their decoder prior).
+   ``context`` (optional, not in ``all``: measured worse on whole val tours, docs/models.md):
+   the memory decoder gains its top-down context branch (`models.memory.ContextBranch`, zero
+   at first, so it starts as the memory stage's decoder) and trains with it on the same kind of
+   memories, the GRU frozen (so the qa heads, which read the GRU states, keep their inputs;
+   they read the decoded map through their decoder prior).
 3. ``qa``: LingUNet + question LSTM on the short tours' questions, focal loss (gamma 2), Adam
    lr 2e-4, weight decay 4e-4, gradient accumulation 4 (the appendix); three heads trained side by
    side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly. After
@@ -52,10 +53,11 @@ from sim.groundtruth import observed_cells
 from sim.short_tours import ShortTour, cut_short_tours
 from storage.conventions import NUM_CLASSES
 
-__all__ = ["STAGES", "train"]
+__all__ = ["OPTIONAL_STAGES", "STAGES", "train"]
 
 log = logging.getLogger(__name__)
-STAGES = ("encoder", "memory", "context", "qa", "egobuffer")
+STAGES = ("encoder", "memory", "qa", "egobuffer")  # what ``--stage all`` runs, in order
+OPTIONAL_STAGES = ("context",)  # run by name only
 SAVE_EVERY_S = 180.0
 SHORT_LEN = 20
 # answer thresholds tried on the val short tours; the best one ships with each head

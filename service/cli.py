@@ -540,6 +540,8 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--stage",
         choices=("all", "encoder", "memory", "context", "qa", "egobuffer"),
+        help="all: encoder, memory, qa, egobuffer; context (optional): the memory decoder's "
+        "context branch, after memory",
         default="all",
     )
     tr.add_argument("--encoder-minutes", type=float, default=40.0)

@@ -109,22 +109,27 @@ def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> Non
     assert len(pipe._q_cache) <= 3
 
 
-@pytest.mark.parametrize(("last_row", "semantic", "prior", "timing"),
-                         [(76, False, False, False), (77, False, False, False),
-                          (77, True, False, False), (77, False, True, False),
-                          (77, False, True, True), (76, False, False, True)])  # fmt: skip
+@pytest.mark.parametrize(("last_row", "semantic", "prior", "timing", "context"),
+                         [(76, False, False, False, False), (77, False, False, False, False),
+                          (77, True, False, False, False), (77, False, True, False, False),
+                          (77, False, True, True, False), (76, False, False, True, False),
+                          (77, False, True, True, True),
+                          (76, True, True, False, True)])  # fmt: skip
 def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, semantic: bool,
                                                                 prior: bool, timing: bool,
+                                                                context: bool,
                                                                 monkeypatch) -> None:  # fmt: skip
     """test that, bf16 aside, decoding only the observed box changes no probability, whether
     the box's raw size is odd or even (the half-resolution logits must be upsampled by exactly 2
     on both paths; an odd box once moved the answers' edges), also with the decoded classes as
     input or as the answers' prior (decoded on the box, they must equal the whole map's), and
-    with the instance timing (its instances found on the box as on the whole map)."""
+    with the instance timing (its instances found on the box as on the whole map), and with
+    the memory decoder's context branch (its reach is the whole map: the box must still
+    decode as the whole map does)."""
     from dataclasses import replace
 
     from models.lingunet import LingUNet
-    from models.memory import SceneMemory
+    from models.memory import SceneMemory, SceneMemoryModel
     from models.temporal import TemporalState
     from storage.conventions import CATEGORIES
 
@@ -136,8 +141,14 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
                                      decoder_prior=prior))  # fmt: skip
     for p in pipe.lingunet.parameters():
         p.data.normal_(0, 0.3)
+    if context:
+        cfg = replace(pipe.memory_model.config, batch_norm=False, context_widths=(8, 8, 8))
+        pipe.memory_model = SceneMemoryModel(cfg).eval()
     for p in pipe.memory_model.decoder.parameters():  # a decoded map far from uniform
         p.data.normal_(0, 0.3)
+    if context:  # the branch off zero, as trained
+        for p in pipe.memory_model.context.parameters():
+            p.data.normal_(0, 0.3)
     state = SceneMemory.create(pipe.memory_model.config.mem_dim, MapGeometry(0, 0, 0.02, 200, 200),
                                pipe.cfg.temporal_bins)  # fmt: skip
     obs = torch.zeros(200, 200, dtype=torch.bool)

@@ -58,24 +58,20 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     from models.memory import SceneMemoryModel
     from models.train import train_memory
 
-    # (the context stage ran after it: its decoder has the context branch)
     before = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
-    assert before.context is not None and pipe.memory_model.context is not None
-    assert record["context"]["steps"] >= 1 and "long_windows" in record["context"]["val"]
+    assert before.context is None and pipe.memory_model.context is None  # an optional stage
     done_min = torch.load(out / ".train" / "memory.pt", weights_only=True)["elapsed_s"] / 60
     mem = train_memory(tmp_path / "data", out, done_min + 0.1, said.append,
                        decoder_from_minutes=0.0)  # fmt: skip
     after = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
     assert mem["decoder_steps"] >= 1 and "long_windows" in mem["val"]
-    assert after.context is None  # the memory stage writes the decoder without the branch
     _assert_only_the_decoder_moved(before, after)
-    # the context stage on it: the GRU and its states unchanged, the branch added and trained
-    from models.train import train_context
-
-    (out / ".train" / "context.pt").unlink()
-    ctx = train_context(tmp_path / "data", out, 0.01, said.append)
+    # the optional context stage on it: the GRU unchanged, the branch added and trained, and
+    # the pipeline loads it
+    record = train(tmp_path / "data", out, ["context"], {"context": 0.01}, said.append)
     grown = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
-    assert ctx["steps"] >= 1 and grown.context is not None
+    assert record["context"]["steps"] >= 1 and "long_windows" in record["context"]["val"]
+    assert grown.context is not None and Pipeline.from_dir(out).memory_model.context is not None
     _assert_only_the_decoder_moved(after, grown)
     assert any(p.abs().sum() > 0 for p in grown.context.up[0].parameters())
 
