@@ -53,11 +53,11 @@ from sim.groundtruth import observed_cells
 from sim.short_tours import ShortTour, cut_short_tours
 from storage.conventions import NUM_CLASSES
 
-__all__ = ["OPTIONAL_STAGES", "STAGES", "train"]
+__all__ = ["STAGES", "train"]
 
 log = logging.getLogger(__name__)
-STAGES = ("encoder", "memory", "qa", "egobuffer")  # what ``--stage all`` runs, in order
-OPTIONAL_STAGES = ("context",)  # run by name only
+# what ``--stage all`` runs, in order; ``context`` runs by name only
+STAGES = ("encoder", "memory", "qa", "egobuffer")
 SAVE_EVERY_S = 180.0
 SHORT_LEN = 20
 # answer thresholds tried on the val short tours; the best one ships with each head
@@ -938,5 +938,7 @@ def train(
         result["data"] = str(data)
         result["wall_s"] = round(time.time() - t0, 1)
         record[stage] = result
+        if stage == "memory":  # its memory.safetensors replaced the context stage's
+            record.pop("context", None)
         log_path.write_text(json.dumps(record, indent=1) + "\n")
     return record

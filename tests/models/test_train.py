@@ -74,6 +74,10 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert grown.context is not None and Pipeline.from_dir(out).memory_model.context is not None
     _assert_only_the_decoder_moved(after, grown)
     assert any(p.abs().sum() > 0 for p in grown.context.up[0].parameters())
+    # retraining the memory stage replaces the decoder: the context stage is then to run again
+    record = train(tmp_path / "data", out, ["memory"], {"memory": 0.01}, said.append, restart=True)
+    assert "context" not in record
+    assert SceneMemoryModel.from_checkpoint(out / "memory.safetensors").context is None
 
 
 def _assert_only_the_decoder_moved(before, after) -> None:
