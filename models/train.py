@@ -431,7 +431,8 @@ def train_memory(
         decoder_steps = _train_decoder(
             st, mods, data, encoder, pcfg, seed, pose_noise, houses_for_cache, losses
         )
-    quality = _finish_memory(st, mods, data, encoder, pcfg)
+    val = load_house(tour_files(data / "val")[0], observed=False)
+    quality = _finish_memory(st, mods, val, encoder, pcfg)
     return {
         "steps": st.step,
         "minutes": round(st.elapsed_s / 60, 1),
@@ -488,14 +489,15 @@ def _train_decoder(
     return steps
 
 
-def _finish_memory(st: _Stage, mods: dict, data: Path, encoder, pcfg: PipelineConfig) -> dict:
+def _finish_memory(
+    st: _Stage, mods: dict, val: HouseData, encoder, pcfg: PipelineConfig
+) -> dict:  # fmt: skip
     """Save the stage's state and ``memory.safetensors``; the decoded map's quality on the val
     house's short tours and 400-step windows."""
     model = mods["model"]
     st.maybe_save(mods, force=True)
     model.eval()
     model.save_checkpoint(st.out / "memory.safetensors")
-    val = load_house(tour_files(data / "val")[0], observed=False)
     quality = _eval_memory(encoder, model, val, pcfg)
     quality["long_windows"] = _eval_memory(encoder, model, val, pcfg, 2, 400, 512)
     st.say(f"{st.name} done: {quality}")
@@ -541,7 +543,7 @@ def train_context(
     losses: list[float] = []
     steps = _train_decoder(st, mods, data, encoder, pcfg, seed, pose_noise, houses_for_cache,
                            losses, CONTEXT_EXTRA_WINDOWS, dihedral=True)  # fmt: skip
-    quality = _finish_memory(st, mods, data, encoder, pcfg)
+    quality = _finish_memory(st, mods, val, encoder, pcfg)
     return {
         "steps": st.step,
         "steps_this_run": steps,

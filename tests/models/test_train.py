@@ -82,8 +82,8 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
 
 def _assert_only_the_decoder_moved(before, after) -> None:
     """The GRU's parameters equal, every decoder parameter the two share changed."""
-    shared = dict(before.named_parameters()).keys() & dict(after.named_parameters()).keys()
     b, a = dict(before.named_parameters()), dict(after.named_parameters())
+    shared = b.keys() & a.keys()
     same = {n for n in shared if torch.equal(b[n], a[n])}
     assert same == {n for n in shared if n.startswith("gru.")}
 
