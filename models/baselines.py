@@ -100,7 +100,7 @@ def smnet_decoder_answer(
     model: SceneMemoryModel, state: SceneMemory, category: str
 ) -> torch.Tensor:
     """(rows, cols) bool: observed cells the memory decoder labels ``category``."""
-    logits = model.decode(state.feature_map())  # (1, K, rows, cols)
+    logits = model.decode(model.decoder_input(state))  # (1, K, rows, cols)
     return (logits[0].argmax(0) == category_id(category)) & state.observed_map()
 
 

@@ -371,7 +371,8 @@ def _map_input(pipe: Pipeline, state: SceneMemory, temporal: Callable) -> torch.
     if pipe.cfg.use_temporal:
         parts.append(temporal(pipe.cfg.n_segments))  # (1, S, R, Cc)
     if pipe.cfg.semantic_input:
-        parts.append(pipe.memory_model.class_probs(x, state.observed_map()))  # (1, K, R, Cc)
+        mm = pipe.memory_model
+        parts.append(mm.class_probs(mm.decoder_input(state), state.observed_map()))  # (1, K, R, Cc)
     return torch.cat(parts, dim=1)
 
 
@@ -425,7 +426,9 @@ def _topdown_outputs(
     temporal = functools.cache(state.temporal_map)  # (1, S, R, Cc), slow: once per tour
     # (1, K, R, Cc) class probabilities, 0 unobserved: SMNetDecoder's map, the heads' priors
     decoded = functools.cache(
-        lambda: models.ingest.memory_model.class_probs(state.feature_map(), observed)
+        lambda: models.ingest.memory_model.class_probs(
+            models.ingest.memory_model.decoder_input(state), observed
+        )
     )
     log_odds = functools.cache(lambda: decoder_prior_logits(decoded()))  # (K, R, Cc)
     labels = functools.cache(lambda: decoded()[0].argmax(0) * observed)  # (R, Cc), 0 unobserved

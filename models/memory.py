@@ -12,7 +12,10 @@ pixel's feature is the input, the cell's memory the hidden state), and SMNet's t
 (a 7x7 conv then 3x3 convs with BN + ReLU, 1x1 to the 13 classes), slimmed by default, with
 an optional top-down context branch (`MemoryConfig.context_widths`): SMNet's decoder sees a few
 cells around each cell; the branch, a bias-free U-Net over the memory, lets a cell's class depend
-on the shape of what surrounds it over a metre or more (a bed's rectangle, a sofa's outline).
+on the shape of what surrounds it over a metre or more (a bed's rectangle, a sofa's outline),
+and an optional height input (`MemoryConfig.height_input`): the decoder also reads each observed
+cell's highest point above the floor (`SceneMemory.height_map`), which tells a bed (about 0.5 m)
+from a table (0.75 m) or a counter (0.9 m) whatever the piece looks like.
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ from storage.conventions import CELL_M, NUM_CLASSES, MapGeometry
 __all__ = ["GROW_BLOCK_CELLS", "ContextBranch", "MemoryConfig", "SceneMemory", "SceneMemoryModel"]
 
 GROW_BLOCK_CELLS = 50  # 1 m at 0.02 m cells
+# the floor is the most common top height of the observed cells, binned this finely
+FLOOR_BIN_MM = 20
+# heights above the floor, in metres, are clipped to this range for the decoder
+HEIGHT_RANGE_M = (-0.5, 2.5)
 
 
 def _regrid(x: torch.Tensor, old: MapGeometry, new: MapGeometry, r0: int, c0: int) -> torch.Tensor:
@@ -170,6 +177,32 @@ class SceneMemory:
         """(rows, cols) bool."""
         return self.observed.reshape(self.geom.rows, self.geom.cols)  # (R, Cc)
 
+    def floor_mm(self) -> int:
+        """The floor's height in world millimetres: the most common highest point of the
+        observed cells (the median of those in the fullest `FLOOR_BIN_MM` bin; 0 with nothing
+        observed). In
+        a home seen from eye height most observed cells are floor, and the estimate needs no
+        knowledge of where the world's origin is."""
+        tops = self.top_mm[self.observed]
+        if tops.numel() == 0:
+            return 0
+        bins = torch.div(tops - tops.min(), FLOOR_BIN_MM, rounding_mode="floor")
+        mode = torch.bincount(bins).argmax()
+        return int(tops[bins == mode].median())
+
+    def height_map(self, box: tuple[int, int, int, int] | None = None) -> torch.Tensor:
+        """(1, 1, rows, cols) each observed cell's highest point above `floor_mm`, in metres
+        clipped to `HEIGHT_RANGE_M`, 0 where never observed (``box = (r0, r1, c0, c1)``: those
+        rows and columns only). A memory loaded from a file without heights (format
+        ``sparse-2``) reads as all floor."""
+        g = self.geom
+        top = self.top_mm.to(torch.float32) - float(self.floor_mm())
+        h = (top / 1000.0).clamp(*HEIGHT_RANGE_M) * self.observed.to(torch.float32)
+        h = h.reshape(1, 1, g.rows, g.cols)
+        if box is not None:
+            h = h[..., box[0] : box[1], box[2] : box[3]]
+        return h.to(self.features.dtype)
+
     def save(self, path: str | Path, quant: int = 0) -> None:
         """Write to safetensors; `load` gives back bit-identical tensors. Only observed cells
         are stored (the others are zero by construction); ``quant`` (the `update` grid, at most
@@ -236,7 +269,8 @@ class MemoryConfig:
     batch_norm: BN after each conv as SMNet (False: conv biases only, so a cell's class does not
     depend on how much unobserved map a batch happened to hold, which BN's batch statistics do);
     context_widths: the context branch's widths, one stride-2 level each (empty: none), see
-    `ContextBranch`."""
+    `ContextBranch`; height_input: the decoder (and the branch) also read
+    `SceneMemory.height_map` as one more input channel, after the memory's."""
 
     feat_dim: int = 64
     mem_dim: int = 64
@@ -245,6 +279,7 @@ class MemoryConfig:
     num_classes: int = NUM_CLASSES
     batch_norm: bool = True
     context_widths: tuple[int, ...] = ()
+    height_input: bool = False
 
 
 class ContextBranch(nn.Module):
@@ -302,7 +337,7 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         for p in self.gru.parameters():
             nn.init.uniform_(p, -0.01, 0.01)
         layers: list[nn.Module] = []
-        cin = cfg.mem_dim
+        cin = self.in_channels
         for i, w in enumerate(cfg.decoder_widths):
             k = cfg.first_kernel if i == 0 else 3
             layers.append(nn.Conv2d(cin, w, k, 1, k // 2, bias=not cfg.batch_norm))
@@ -313,8 +348,26 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         layers.append(nn.Conv2d(cin, cfg.num_classes, 1))
         self.decoder = nn.Sequential(*layers)
         self.context = (
-            ContextBranch(cfg.mem_dim, cfg.context_widths, cin) if cfg.context_widths else None
+            ContextBranch(self.in_channels, cfg.context_widths, cin) if cfg.context_widths else None
         )
+
+    @property
+    def in_channels(self) -> int:
+        """The decoder's input channels: the memory's, and the height map's if it reads it."""
+        return self.config.mem_dim + int(self.config.height_input)
+
+    def decoder_input(
+        self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
+    ) -> torch.Tensor:
+        """(1, in_channels, rows, cols) what `decode` reads of a memory: its features and, with
+        ``height_input``, its `SceneMemory.height_map` (``box``: those rows and columns only).
+        Zero on never-observed cells, as the memory is."""
+        x = state.feature_map()
+        if box is not None:
+            x = x[..., box[0] : box[1], box[2] : box[3]]
+        if not self.config.height_input:
+            return x
+        return torch.cat([x, state.height_map(box)], dim=1)
 
     def step(
         self, state: SceneMemory, proj: Projection, quant: int = 0, gate_m: float | None = None
@@ -382,7 +435,8 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         return features
 
     def decode(self, memory_map: torch.Tensor) -> torch.Tensor:
-        """memory_map: (B, mem_dim, H, W) -> top-down class logits (B, num_classes, H, W)."""
+        """memory_map: (B, in_channels, H, W), `decoder_input` -> top-down class logits (B,
+        num_classes, H, W)."""
         if self.context is None:
             return self.decoder(memory_map)
         hidden = self.decoder[:-1](memory_map) + self.context(memory_map)

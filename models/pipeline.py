@@ -327,9 +327,8 @@ class Pipeline:
     ) -> torch.Tensor:
         """(1, num_classes, rows, cols) the memory decoder's class probabilities, zero off the
         observed cells (``box``: those rows and columns only, as `memory_input`)."""
-        x, obs = state.feature_map(), state.observed_map()
+        x, obs = self.memory_model.decoder_input(state, box), state.observed_map()
         if box is not None:
-            x = x[..., box[0] : box[1], box[2] : box[3]]
             obs = obs[box[0] : box[1], box[2] : box[3]]
         with self._autocast():
             return self.memory_model.class_probs(x, obs)

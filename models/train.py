@@ -11,7 +11,9 @@ Stages (each resumable: its state is saved every few minutes under ``OUT/.train/
    the memory decoder gains its top-down context branch (`models.memory.ContextBranch`, zero
    at first, so it starts as the memory stage's decoder) and trains with it on the same kind of
    memories, the GRU frozen (so the qa heads, which read the GRU states, keep their inputs;
-   they read the decoded map through their decoder prior).
+   they read the decoded map through their decoder prior). ``height`` (optional, likewise):
+   the memory decoder gains the height input (`MemoryConfig.height_input`, each cell's highest
+   point above the floor) and trains with it the same way.
 3. ``qa``: LingUNet + question LSTM on the short tours' questions, focal loss (gamma 2), Adam
    lr 2e-4, weight decay 4e-4, gradient accumulation 4 (the appendix); three heads trained side by
    side on the same memories: Ours+temporal, Ours (no temporal channels) and LangOnly. After
@@ -237,6 +239,33 @@ def _class_weights(labels: np.ndarray, max_weight: float = 4.0) -> torch.Tensor:
     return torch.tensor(np.clip(w, 1.0, max_weight), dtype=torch.float32)
 
 
+def recolour_categories(
+    rgb: torch.Tensor, labels: torch.Tensor, rng: np.random.Generator, p: float
+) -> torch.Tensor:
+    """Each category (not void) seen in a frame, with probability ``p``, gets a colour of its
+    own: its pixels' channels mixed by a random matrix (a permutation of the channels blended
+    with the identity, then per-channel gains in [0.6, 1.4]) and pulled up to halfway to their
+    grey. So a category's few training models stand for models of any colour (the held-out
+    pools' beds, drawers and shelving differ from the training ones in colour as well as
+    shape). rgb (B, 3, H, W) in [0, 1], labels (B, H, W); returns a new tensor."""
+    if p <= 0:
+        return rgb
+    out = rgb.clone()
+    for b in range(rgb.shape[0]):
+        for c in torch.unique(labels[b]).tolist():
+            if c == 0 or rng.random() >= p:
+                continue
+            mask = labels[b] == c  # (H, W)
+            perm = torch.eye(3)[torch.from_numpy(rng.permutation(3))]
+            mix = torch.eye(3) + float(rng.uniform(0, 1)) * (perm - torch.eye(3))
+            mix = mix * torch.from_numpy(rng.uniform(0.6, 1.4, (3, 1))).float()
+            px = out[b][:, mask]  # (3, n)
+            px = mix @ px
+            px = px + float(rng.uniform(0, 0.5)) * (px.mean(0, keepdim=True) - px)
+            out[b][:, mask] = px.clamp(0, 1)
+    return out
+
+
 def train_encoder(
     data: Path,
     out: Path,
@@ -247,8 +276,10 @@ def train_encoder(
     seed: int = 0,
     crop: tuple[int, int] | None = None,
     input_scale: float = 0.5,
+    recolour: float = 0.0,
 ) -> dict:
-    """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows)."""
+    """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows);
+    ``recolour``: `recolour_categories`' probability (0: off, as the shipped encoder)."""
     st = _Stage("encoder", out, minutes, say)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -279,6 +310,7 @@ def train_encoder(
                 labels = labels[..., y0 : y0 + ch, x0 : x0 + cw]
             if rng.random() < 0.5:  # mirror the view
                 rgb, depth, labels = rgb.flip(-1), depth.flip(-1), labels.flip(-1)
+            rgb = recolour_categories(rgb, labels, rng, recolour)
             rgb = (rgb * float(rng.uniform(0.7, 1.3)) + float(rng.uniform(-0.08, 0.08))).clamp(0, 1)
             frac = min(st.elapsed_s / st.budget_s, 1.0)  # cosine decay over the budget
             for g in opt.param_groups:
@@ -306,6 +338,7 @@ def train_encoder(
         "minutes": round(st.elapsed_s / 60, 1),
         "val": quality,
         "final_loss": float(np.mean(losses[-50:])) if losses else None,
+        "recolour": recolour,
     }
 
 
@@ -372,7 +405,8 @@ def _decoder_samples(
         for t in _short_tours(house, rng, count, length, size):
             feats, depth, c2w, sem = _window_inputs(house, t, encoder)
             state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
-            out.append((state.feature_map().half(), sem[None], state.observed_map()[None]))
+            x = model.decoder_input(state).half()
+            out.append((x, sem[None], state.observed_map()[None]))
     return out
 
 
@@ -409,10 +443,8 @@ def train_memory(
         house = next(houses)
         for t in _short_tours(house, rng, 10):
             feats, depth, c2w, sem = _window_inputs(house, t, encoder)
-            state, new = _build_memory(model, feats, depth, c2w, house, t, pcfg)
-            g = t.geom
-            fmap = new.reshape(1, g.rows, g.cols, -1).permute(0, 3, 1, 2)  # (1, C, R, Cc)
-            logits = model.decode(fmap)
+            state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            logits = model.decode(model.decoder_input(state))  # its features: the new states
             loss = masked_cross_entropy(logits, sem[None], state.observed_map()[None])
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -505,34 +537,58 @@ def _finish_memory(
 
 
 def train_context(
+    data: Path, out: Path, minutes: float, say: Callable[[str], None], **kw
+) -> dict:  # fmt: skip
+    """The memory decoder with its context branch (`CONTEXT_WIDTHS`, the branch at a 1e-3
+    learning rate), trained as `_grow_decoder` says."""
+    return _grow_decoder("context", {"context_widths": CONTEXT_WIDTHS}, data, out, minutes, say,
+                         **{"context_lr": 1e-3, "seed": 3, **kw})  # fmt: skip
+
+
+def train_height(
+    data: Path, out: Path, minutes: float, say: Callable[[str], None], **kw
+) -> dict:  # fmt: skip
+    """The memory decoder with the height input (`MemoryConfig.height_input`: each cell's
+    highest point above the floor as one more input channel, its weights zero at first),
+    trained as `_grow_decoder` says."""
+    return _grow_decoder("height", {"height_input": True}, data, out, minutes, say,
+                         **{"seed": 4, **kw})  # fmt: skip
+
+
+def _grow_decoder(
+    name: str,
+    changes: dict,
     data: Path,
     out: Path,
     minutes: float,
     say: Callable[[str], None],
     lr: float = 3e-4,
-    context_lr: float = 1e-3,
+    context_lr: float = 3e-4,
     seed: int = 3,
     pose_noise: str = "none",
     houses_for_cache: int = 12,
 ) -> dict:
-    """The memory decoder with its context branch (`CONTEXT_WIDTHS`), the GRU frozen: the
-    memory stage's decoder phase on more windows (`CONTEXT_EXTRA_WINDOWS`), with all 8 flips
-    and quarter turns of the map, the new branch at ``context_lr``. Starts from the memory
-    stage's ``memory.safetensors`` and replaces it."""
-    st = _Stage("context", out, minutes, say)
+    """The memory stage's decoder grown by ``changes`` to its `MemoryConfig` (new parts start
+    at zero, so it starts as the memory stage's decoder), the GRU frozen (the qa heads, which
+    read the GRU states, keep their inputs; they read the decoded map through their decoder
+    prior): the memory stage's decoder phase on more windows (`CONTEXT_EXTRA_WINDOWS`), with all
+    8 flips and quarter turns of the map, a context branch at ``context_lr``. Starts from
+    ``memory.safetensors`` and replaces it."""
+    st = _Stage(name, out, minutes, say)
     torch.manual_seed(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     base = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
-    model = SceneMemoryModel(replace(base.config, context_widths=CONTEXT_WIDTHS)).train()
-    res = model.load_state_dict(base.state_dict(), strict=False)
+    model = SceneMemoryModel(replace(base.config, **changes)).train()
+    saved = _grow_into(model, base.state_dict(), "memory", say)
+    res = model.load_state_dict(saved, strict=False)
     if res.unexpected_keys or any(not k.startswith("context.") for k in res.missing_keys):
         raise RuntimeError(f"{out / 'memory.safetensors'}: not a memory model of this kind "
                            f"({res.unexpected_keys or res.missing_keys})")  # fmt: skip
     model.gru.requires_grad_(False)
-    opt = torch.optim.Adam([
-        {"params": list(model.decoder.parameters()), "lr": lr},
-        {"params": list(model.context.parameters()), "lr": context_lr},
-    ])  # fmt: skip
+    groups = [{"params": list(model.decoder.parameters()), "lr": lr}]
+    if model.context is not None:
+        groups.append({"params": list(model.context.parameters()), "lr": context_lr})
+    opt = torch.optim.Adam(groups)
     mods = {"model": model, "opt": opt}
     st.resume(mods)
     pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M)
@@ -548,7 +604,7 @@ def train_context(
         "steps": st.step,
         "steps_this_run": steps,
         "minutes": round(st.elapsed_s / 60, 1),
-        "context_widths": list(CONTEXT_WIDTHS),
+        "config": {k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()},
         "val_before": before,
         "val": quality,
         "final_loss": float(np.mean(losses[-20:])) if losses else None,
@@ -566,7 +622,7 @@ def _eval_memory(
     for t in _short_tours(house, np.random.default_rng(7), n, length, size):
         feats, depth, c2w, sem = _window_inputs(house, t, encoder)
         state, _new = _build_memory(model, feats, depth, c2w, house, t, pcfg)
-        logits = model.decode(state.feature_map())
+        logits = model.decode(model.decoder_input(state))
         obs = state.observed_map().numpy()
         preds.append(logits.argmax(1)[0].numpy()[obs])
         targets.append(sem.numpy()[obs])
@@ -602,7 +658,7 @@ def _qa_samples(
                 (
                     state.feature_map().half(),
                     state.temporal_map(pcfg.n_segments).to(torch.uint8),
-                    model.class_probs(state.feature_map(), state.observed_map()).half(),
+                    model.class_probs(model.decoder_input(state), state.observed_map()).half(),
                     [q["question"] for q in t.questions],
                     torch.from_numpy(targets),
                 )
@@ -904,6 +960,7 @@ def train(
     say: Callable[[str], None] = log.info,
     restart: bool = False,
     pose_noise: str = "none",
+    encoder_recolour: float = 0.0,
 ) -> dict:
     """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
     ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
@@ -916,6 +973,7 @@ def train(
         "encoder": "encoder.safetensors",
         "memory": "memory.safetensors",
         "context": "memory.safetensors",
+        "height": "memory.safetensors",
         "qa": "lingunet.safetensors",
         "egobuffer": "egobuffer-attn/egobuffer.safetensors",
     }
@@ -923,6 +981,7 @@ def train(
         "encoder": train_encoder,
         "memory": train_memory,
         "context": train_context,
+        "height": train_height,
         "qa": train_qa,
         "egobuffer": train_egobuffer,
     }
@@ -933,14 +992,17 @@ def train(
         if restart:
             (out / ".train" / f"{stage}.pt").unlink(missing_ok=True)
         t0 = time.time()
-        extra = {"pose_noise": pose_noise} if stage != "encoder" else {}
+        extra = {"pose_noise": pose_noise}
+        if stage == "encoder":
+            extra = {"recolour": encoder_recolour}
         result = fns[stage](data, out, minutes[stage], say, **extra)
-        if extra:
+        if stage != "encoder":
             result["pose_noise"] = pose_noise
         result["data"] = str(data)
         result["wall_s"] = round(time.time() - t0, 1)
         record[stage] = result
-        if stage == "memory":  # its memory.safetensors replaced the context stage's
+        if stage == "memory":  # its memory.safetensors replaced the grown decoders'
             record.pop("context", None)
+            record.pop("height", None)
         log_path.write_text(json.dumps(record, indent=1) + "\n")
     return record

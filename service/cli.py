@@ -153,11 +153,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from models.pose_noise import PoseNoise
     from models.train import STAGES, train
 
+    if not 0.0 <= args.encoder_recolour <= 1.0:
+        sys.stderr.write(f"emqa: error: --encoder-recolour is a probability in [0, 1], not "
+                         f"{args.encoder_recolour}\n")  # fmt: skip
+        return 2
     stages = list(STAGES) if args.stage == "all" else [args.stage]
     minutes = {
         "encoder": args.encoder_minutes,
         "memory": args.memory_minutes,
         "context": args.context_minutes,
+        "height": args.height_minutes,
         "qa": args.qa_minutes,
         "egobuffer": args.egobuffer_minutes,
     }
@@ -167,7 +172,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         sys.stderr.flush()
 
     record = train(args.data, args.out, stages, minutes, say, restart=args.restart,
-                   pose_noise=str(PoseNoise.parse(args.pose_noise)))  # fmt: skip
+                   pose_noise=str(PoseNoise.parse(args.pose_noise)),
+                   encoder_recolour=args.encoder_recolour)  # fmt: skip
     print(json.dumps(record))
     return 0
 
@@ -539,14 +545,22 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", default="weights", help="weights folder (default: weights)")
     tr.add_argument(
         "--stage",
-        choices=("all", "encoder", "memory", "context", "qa", "egobuffer"),
-        help="all: encoder, memory, qa, egobuffer; context (optional): the memory decoder's "
-        "context branch, after memory",
+        choices=("all", "encoder", "memory", "context", "height", "qa", "egobuffer"),
+        help="all: encoder, memory, qa, egobuffer; context and height (optional, after "
+        "memory): the memory decoder grown by a context branch or by the height input",
         default="all",
     )
     tr.add_argument("--encoder-minutes", type=float, default=40.0)
+    tr.add_argument(
+        "--encoder-recolour",
+        type=float,
+        default=0.0,
+        help="probability that a category seen in a training frame gets a random colour of "
+        "its own (default 0: the shipped encoder's recipe)",
+    )
     tr.add_argument("--memory-minutes", type=float, default=47.0)
     tr.add_argument("--context-minutes", type=float, default=30.0)
+    tr.add_argument("--height-minutes", type=float, default=30.0)
     tr.add_argument("--qa-minutes", type=float, default=80.0)
     tr.add_argument("--egobuffer-minutes", type=float, default=15.0)
     tr.add_argument("--restart", action="store_true", help="retrain stages already trained")

@@ -125,7 +125,8 @@ class MemoryEngine:
     @torch.no_grad()
     def semantic_map(self, state: SceneMemory) -> np.ndarray:
         """(rows, cols) uint8 predicted class ids, 0 (void) where never observed."""
-        logits = self.pipeline.memory_model.decode(state.feature_map())[0]  # (13, rows, cols)
+        mm = self.pipeline.memory_model
+        logits = mm.decode(mm.decoder_input(state))[0]  # (13, rows, cols)
         classes = logits.argmax(0).to(torch.uint8)
         return (classes * state.observed_map()).numpy()
 

@@ -65,7 +65,7 @@ def main(old_dir: str, new_dir: str, tour: str) -> None:
                 obs = state.observed_map().numpy()
                 row = {"start": int(t.start)}
                 for name, model in (("old", old), ("new", new)):
-                    pred = model.decode(state.feature_map()).argmax(1)[0].numpy()
+                    pred = model.decode(model.decoder_input(state)).argmax(1)[0].numpy()
                     row[name] = scores(pred[obs], sem.numpy()[obs])
                 out.setdefault(kind, []).append(row)
     print(json.dumps(out, indent=1))

@@ -242,6 +242,64 @@ def test_the_context_branch_maps_zeros_to_zeros_and_a_lattice_crop_gives_the_who
         assert not torch.allclose(model.decode(x), plain, atol=1e-3)
 
 
+def test_the_floor_is_the_most_common_top_and_the_height_map_is_measured_from_it() -> None:
+    """test that the floor estimate is the median of the fullest 2 cm bin of observed tops (here
+    a floor at 312-318 mm, tables at 1.07 m, a shelf top at 3.9 m, never-observed cells at 0),
+    and that the height map is each observed cell's top above it, clipped, 0 where never
+    observed, on a box as on the whole map; an empty memory's floor is 0."""
+    geom = MapGeometry(0.0, 0.0, 0.02, 10, 12)
+    state = SceneMemory.create(4, geom)
+    assert state.floor_mm() == 0 and torch.equal(state.height_map(), torch.zeros(1, 1, 10, 12))
+    n = geom.rows * geom.cols
+    top = torch.zeros(n, dtype=torch.int32)
+    top[:60] = 312 + torch.arange(60, dtype=torch.int32) % 7  # the floor: 312..318
+    top[60:90] = 1070  # table tops
+    top[90] = 3900  # above the clip
+    state.top_mm[:] = top
+    state.observed[:91] = True
+    assert state.floor_mm() == 315
+    h = state.height_map().reshape(-1)
+    assert torch.allclose(h[:60], (top[:60] - 315).float() / 1000.0)
+    assert torch.allclose(h[60:90], torch.full((30,), 0.755))
+    assert h[90] == 2.5 and torch.equal(h[91:], torch.zeros(n - 91))
+    assert torch.equal(state.height_map((2, 7, 3, 11)), state.height_map()[..., 2:7, 3:11])
+
+
+def test_a_decoder_that_gains_the_height_input_decodes_as_before_and_learns_from_it() -> None:
+    """test that a decoder grown by the height input (its new input channel's weights zero,
+    `models.train._grow_into`) gives the plain decoder's logits, reads one more channel
+    (`decoder_input`: the memory, then the height map), and that the top-down CE reaches the
+    new weights, which then make the logits depend on the heights."""
+    from models.train import _grow_into
+
+    torch.manual_seed(2)
+    plain = SceneMemoryModel(dataclasses.replace(TINY_MEMORY, batch_norm=False)).eval()
+    grown = SceneMemoryModel(dataclasses.replace(plain.config, height_input=True)).eval()
+    res = grown.load_state_dict(_grow_into(grown, plain.state_dict(), "m", lambda m: None))
+    assert not res.missing_keys and not res.unexpected_keys and grown.in_channels == 9
+    geom = MapGeometry(0.0, 0.0, 0.02, 30, 34)
+    state = SceneMemory.create(8, geom)
+    state.observed[:700] = True
+    state.features[:700] = torch.rand(700, 8) * 2 - 1
+    state.top_mm[:700] = torch.randint(0, 1500, (700,), dtype=torch.int32)
+    x = grown.decoder_input(state)
+    assert x.shape == (1, 9, 30, 34) and torch.equal(x[:, :8], state.feature_map())
+    assert torch.equal(x[:, 8:], state.height_map())
+    with torch.no_grad():
+        same = plain.decode(plain.decoder_input(state))  # up to the sums' order
+        assert torch.allclose(grown.decode(x), same, atol=1e-6)
+    grown.train()
+    loss = masked_cross_entropy(grown.decode(x), torch.randint(0, 13, (1, 30, 34)),
+                                state.observed_map()[None])  # fmt: skip
+    loss.backward()
+    assert grown.decoder[0].weight.grad[:, 8].abs().sum() > 0  # the height channel's weights
+    with torch.no_grad():
+        grown.decoder[0].weight[:, 8].normal_(0, 0.5)
+        flat = x.clone()
+        flat[:, 8] = 0
+        assert not torch.allclose(grown.decode(x), grown.decode(flat), atol=1e-4)
+
+
 def test_context_branch_gradients_reach_every_parameter() -> None:
     """test that the top-down CE backpropagates through the context branch to every weight
     once its last layer is off zero (it starts at zero, as a residual branch)."""

@@ -109,15 +109,20 @@ def test_question_embeddings_are_kept_and_equal_the_encoders(monkeypatch) -> Non
     assert len(pipe._q_cache) <= 3
 
 
-@pytest.mark.parametrize(("last_row", "semantic", "prior", "timing", "context"),
-                         [(76, False, False, False, False), (77, False, False, False, False),
-                          (77, True, False, False, False), (77, False, True, False, False),
-                          (77, False, True, True, False), (76, False, False, True, False),
-                          (77, False, True, True, True),
-                          (76, True, True, False, True)])  # fmt: skip
+@pytest.mark.parametrize(("last_row", "semantic", "prior", "timing", "context", "height"),
+                         [(76, False, False, False, False, False),
+                          (77, False, False, False, False, False),
+                          (77, True, False, False, False, False),
+                          (77, False, True, False, False, False),
+                          (77, False, True, True, False, False),
+                          (76, False, False, True, False, False),
+                          (77, False, True, True, True, False),
+                          (76, True, True, False, True, False),
+                          (77, False, True, True, False, True),
+                          (76, True, True, False, True, True)])  # fmt: skip
 def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, semantic: bool,
                                                                 prior: bool, timing: bool,
-                                                                context: bool,
+                                                                context: bool, height: bool,
                                                                 monkeypatch) -> None:  # fmt: skip
     """test that, bf16 aside, decoding only the observed box changes no probability, whether
     the box's raw size is odd or even (the half-resolution logits must be upsampled by exactly 2
@@ -125,7 +130,8 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     input or as the answers' prior (decoded on the box, they must equal the whole map's), and
     with the instance timing (its instances found on the box as on the whole map), and with
     the memory decoder's context branch (its reach is the whole map: the box must still
-    decode as the whole map does)."""
+    decode as the whole map does), and with its height input (the floor found on the whole
+    map)."""
     from dataclasses import replace
 
     from models.lingunet import LingUNet
@@ -141,8 +147,9 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
                                      decoder_prior=prior))  # fmt: skip
     for p in pipe.lingunet.parameters():
         p.data.normal_(0, 0.3)
-    if context:
-        cfg = replace(pipe.memory_model.config, batch_norm=False, context_widths=(8, 8, 8))
+    if context or height:
+        cfg = replace(pipe.memory_model.config, batch_norm=False, height_input=height,
+                      context_widths=(8, 8, 8) if context else ())  # fmt: skip
         pipe.memory_model = SceneMemoryModel(cfg).eval()
     for p in pipe.memory_model.decoder.parameters():  # a decoded map far from uniform
         p.data.normal_(0, 0.3)
@@ -156,6 +163,10 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     flat = obs.reshape(-1)
     state.features[flat] = torch.rand(int(flat.sum()), state.features.shape[1]) * 2 - 1
     state.observed[flat] = True
+    if height:  # mostly floor at 0.3 m, the rest up to 2 m above it
+        top = torch.full((int(flat.sum()),), 300, dtype=torch.int32)
+        top[::3] = torch.randint(300, 2300, (len(top[::3]),), dtype=torch.int32)
+        state.top_mm[flat] = top
     bits = torch.zeros(200 * 200, pipe.cfg.temporal_bins // 8, dtype=torch.uint8)
     bits[flat] = torch.randint(1, 255, (int(flat.sum()), bits.shape[1]), dtype=torch.uint8)
     state.temporal = TemporalState(bits, 2, 100)

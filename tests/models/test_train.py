@@ -17,6 +17,35 @@ def test_class_weights_keep_void_at_one_and_bound_rare_classes():
     assert w[5] == 4.0  # absent classes get the bound
 
 
+def test_recolouring_changes_only_the_chosen_categories_pixels_within_range() -> None:
+    """test that the encoder's colour augmentation leaves void and (at probability 0) every
+    pixel alone, gives (at probability 1) each category's pixels a new colour in [0, 1], the
+    same transform for all of one category's pixels in a frame, and that the CLI refuses a
+    probability outside [0, 1]."""
+    from models.train import recolour_categories
+    from service.cli import main
+
+    torch.manual_seed(0)
+    rgb = torch.rand(2, 3, 12, 16) * 0.8 + 0.1
+    labels = torch.zeros(2, 12, 16, dtype=torch.long)
+    labels[:, 2:6, 3:9] = 3
+    labels[1, 7:, 10:] = 7
+    assert torch.equal(recolour_categories(rgb, labels, np.random.default_rng(1), 0.0), rgb)
+    out = recolour_categories(rgb, labels, np.random.default_rng(1), 1.0)
+    void = labels == 0  # (B, H, W)
+    assert torch.equal(out.permute(0, 2, 3, 1)[void], rgb.permute(0, 2, 3, 1)[void])
+    assert out.min() >= 0 and out.max() <= 1
+    for b, c in ((0, 3), (1, 3), (1, 7)):
+        sel = labels[b] == c
+        assert not torch.allclose(out[b][:, sel], rgb[b][:, sel], atol=1e-3)
+    # one pixel's colour twice in a category: recoloured alike
+    rgb2 = rgb.clone()
+    rgb2[0, :, 2, 3] = rgb2[0, :, 5, 8]
+    out2 = recolour_categories(rgb2, labels, np.random.default_rng(1), 1.0)
+    assert torch.allclose(out2[0, :, 2, 3], out2[0, :, 5, 8])
+    assert main(["train", "--data", "nowhere", "--encoder-recolour", "1.5"]) == 2
+
+
 def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     """test that `emqa train` runs every stage on tiny generated tours, writes a weights folder
     the pipeline and the evaluator load (with calibrated thresholds), and skips finished
@@ -74,9 +103,17 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert grown.context is not None and Pipeline.from_dir(out).memory_model.context is not None
     _assert_only_the_decoder_moved(after, grown)
     assert any(p.abs().sum() > 0 for p in grown.context.up[0].parameters())
-    # retraining the memory stage replaces the decoder: the context stage is then to run again
+    # the optional height stage on top: one more input channel, trained, the GRU unchanged
+    record = train(tmp_path / "data", out, ["height"], {"height": 0.01}, said.append)
+    tall = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
+    assert record["height"]["steps"] >= 1 and record["height"]["config"] == {"height_input": True}
+    assert tall.config.height_input and tall.context is not None
+    assert Pipeline.from_dir(out).memory_model.in_channels == tall.config.mem_dim + 1
+    _assert_only_the_decoder_moved(grown, tall)
+    assert tall.decoder[0].weight[:, -1].abs().sum() > 0
+    # retraining the memory stage replaces the decoder: the grown stages are then to run again
     record = train(tmp_path / "data", out, ["memory"], {"memory": 0.01}, said.append, restart=True)
-    assert "context" not in record
+    assert "context" not in record and "height" not in record
     assert SceneMemoryModel.from_checkpoint(out / "memory.safetensors").context is None
 
 
