@@ -180,9 +180,8 @@ class SceneMemory:
     def floor_mm(self) -> int:
         """The floor's height in world millimetres: the most common highest point of the
         observed cells (the median of those in the fullest `FLOOR_BIN_MM` bin; 0 with nothing
-        observed). In
-        a home seen from eye height most observed cells are floor, and the estimate needs no
-        knowledge of where the world's origin is."""
+        observed). In a home seen from eye height most observed cells are floor, and the
+        estimate needs no knowledge of where the world's origin is."""
         tops = self.top_mm[self.observed]
         if tops.numel() == 0:
             return 0
