@@ -242,18 +242,20 @@ def _class_weights(labels: np.ndarray, max_weight: float = 4.0) -> torch.Tensor:
 def recolour_categories(
     rgb: torch.Tensor, labels: torch.Tensor, rng: np.random.Generator, p: float
 ) -> torch.Tensor:
-    """Each category (not void) seen in a frame, with probability ``p``, gets a colour of its
-    own: its pixels' channels mixed by a random matrix (a permutation of the channels blended
-    with the identity, then per-channel gains in [0.6, 1.4]) and pulled up to halfway to their
-    grey. So a category's few training models stand for models of any colour (the held-out
-    pools' beds, drawers and shelving differ from the training ones in colour as well as
-    shape). rgb (B, 3, H, W) in [0, 1], labels (B, H, W); returns a new tensor."""
+    """Each class seen in a frame (void too: its walls and floors), with probability ``p``,
+    gets a colour of its own: its pixels' channels mixed by a random matrix (a permutation of
+    the channels blended with the identity, then per-channel gains in [0.6, 1.4]) and pulled up
+    to halfway to their grey. So a category's few training models stand for models of any
+    colour (the held-out pools' beds, drawers and shelving differ from the training ones in
+    colour as well as shape); void is recoloured as often, or an odd colour would itself say
+    "furniture" (with the categories alone, 8-13% of the val and test walls became cabinets).
+    rgb (B, 3, H, W) in [0, 1], labels (B, H, W); returns a new tensor."""
     if p <= 0:
         return rgb
     out = rgb.clone()
     for b in range(rgb.shape[0]):
         for c in torch.unique(labels[b]).tolist():
-            if c == 0 or rng.random() >= p:
+            if rng.random() >= p:
                 continue
             mask = labels[b] == c  # (H, W)
             perm = torch.eye(3)[torch.from_numpy(rng.permutation(3))]

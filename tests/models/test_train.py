@@ -18,10 +18,10 @@ def test_class_weights_keep_void_at_one_and_bound_rare_classes():
 
 
 def test_recolouring_changes_only_the_chosen_categories_pixels_within_range() -> None:
-    """test that the encoder's colour augmentation leaves void and (at probability 0) every
-    pixel alone, gives (at probability 1) each category's pixels a new colour in [0, 1], the
-    same transform for all of one category's pixels in a frame, and that the CLI refuses a
-    probability outside [0, 1]."""
+    """test that the encoder's colour augmentation leaves (at probability 0) every pixel
+    alone, gives (at probability 1) each class's pixels, void's too, a new colour in [0, 1],
+    the same transform for all of one class's pixels in a frame and another for another
+    class, and that the CLI refuses a probability outside [0, 1]."""
     from models.train import recolour_categories
     from service.cli import main
 
@@ -32,17 +32,17 @@ def test_recolouring_changes_only_the_chosen_categories_pixels_within_range() ->
     labels[1, 7:, 10:] = 7
     assert torch.equal(recolour_categories(rgb, labels, np.random.default_rng(1), 0.0), rgb)
     out = recolour_categories(rgb, labels, np.random.default_rng(1), 1.0)
-    void = labels == 0  # (B, H, W)
-    assert torch.equal(out.permute(0, 2, 3, 1)[void], rgb.permute(0, 2, 3, 1)[void])
     assert out.min() >= 0 and out.max() <= 1
-    for b, c in ((0, 3), (1, 3), (1, 7)):
+    for b, c in ((0, 0), (0, 3), (1, 0), (1, 3), (1, 7)):
         sel = labels[b] == c
         assert not torch.allclose(out[b][:, sel], rgb[b][:, sel], atol=1e-3)
-    # one pixel's colour twice in a category: recoloured alike
+    # one colour at two pixels of a class: recoloured alike; at a pixel of another class: not
     rgb2 = rgb.clone()
     rgb2[0, :, 2, 3] = rgb2[0, :, 5, 8]
+    rgb2[0, :, 0, 0] = rgb2[0, :, 5, 8]  # void
     out2 = recolour_categories(rgb2, labels, np.random.default_rng(1), 1.0)
     assert torch.allclose(out2[0, :, 2, 3], out2[0, :, 5, 8])
+    assert not torch.allclose(out2[0, :, 0, 0], out2[0, :, 5, 8], atol=1e-3)
     assert main(["train", "--data", "nowhere", "--encoder-recolour", "1.5"]) == 2
 
 
