@@ -61,10 +61,20 @@ class HouseData:
     def categories(self) -> dict[int, str]:
         return {int(k): v["category"] for k, v in self.gt.instances.items()}
 
-    def tensors(self, idx: np.ndarray | list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """rgb (B, 3, H, W) float in [0, 1], depth_m (B, 1, H, W) of frames ``idx``."""
+    def tensors(
+        self, idx: np.ndarray | list[int], height: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """rgb (B, 3, H, W) float in [0, 1], depth_m (B, 1, H, W) of frames ``idx``; with
+        ``height``, depth (B, 2, H, W) with each pixel's height above the camera of the models'
+        poses (`models.encoder.height_above_camera`, what an encoder with the height input
+        reads)."""
         rgb = torch.from_numpy(self.rgb[idx]).permute(0, 3, 1, 2).float() / 255.0
         depth = torch.from_numpy(self.depth_mm[idx].astype(np.float32) / 1000.0)[:, None]
+        if height:
+            from models.encoder import height_above_camera
+
+            up = height_above_camera(depth, self.intr, self.model_poses()[idx])
+            depth = torch.cat([depth, up], 1)
         return rgb, depth
 
 

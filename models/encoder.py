@@ -8,26 +8,31 @@ per stage) cost ~1.3 GFLOP for a 240x320 frame (docs/models.md has the measured 
 
 Shapes: ``rgb (B, 3, H, W)`` float in [0, 1], ``depth_m (B, 1, H, W)`` metres (0 = invalid) ->
 ``seg_logits (B, 13, H, W)`` and ``feats (B, feat_dim, H'/s, W'/s)`` for ``s = out_stride`` and
-``H' = round(H * input_scale)`` (rounded up: ``ceil(H'/s)``).
+``H' = round(H * input_scale)`` (rounded up: ``ceil(H'/s)``). With ``height_input`` the depth
+stem reads two channels, ``(B, 2, H, W)``: the depth and each pixel's height above its camera
+(`height_above_camera`, what `RGBDEncoder.depth_input` appends), the height channel of HHA
+(Gupta et al. 2014) for a world whose floor is not known, only its up axis (world +z).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from models._checkpoint import Checkpointable
-from storage.conventions import NUM_CLASSES
+from storage.conventions import NUM_CLASSES, Intrinsics
 
-__all__ = ["BasicBlock", "EncoderConfig", "RGBDEncoder"]
+__all__ = ["BasicBlock", "EncoderConfig", "RGBDEncoder", "height_above_camera"]
 
 _RGB_MEAN = (0.485, 0.456, 0.406)
 _RGB_STD = (0.229, 0.224, 0.225)
 _DEPTH_MEAN_M = 2.0
 _DEPTH_STD_M = 1.5
+_HEIGHT_SCALE_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,9 @@ class EncoderConfig:
     feat_upsample: the feature map is enlarged bilinearly by this factor after the network (no
         parameters: denser projection for the cost of an interpolation; training the
         segmentation never pays for it).
+    height_input: the depth stem also reads each pixel's height above the camera (world z,
+        metres), so that a table top and a bed are told apart by how high they are, whatever
+        their colour and wherever they fall in the frame.
     """
 
     widths: tuple[int, int, int, int] = (32, 64, 128, 256)
@@ -55,6 +63,7 @@ class EncoderConfig:
     num_classes: int = NUM_CLASSES
     input_scale: float = 1.0
     feat_upsample: int = 1
+    height_input: bool = False
 
     def __post_init__(self) -> None:
         if self.out_stride not in (1, 2, 4):
@@ -117,6 +126,26 @@ class _Up(nn.Module):
         return self.fuse(x + skip)
 
 
+def height_above_camera(
+    depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor | np.ndarray
+) -> torch.Tensor:
+    """(B, 1, H, W) float32: each pixel's world z minus its camera's, in metres (0 where the
+    depth is invalid). depth_m (B, 1, H, W) metres, ``intr`` of any resolution (scaled to H x W),
+    c2w (B, 4, 4) camera-to-world (world +z up). Computed in float64, as
+    `storage.conventions.backproject`."""
+    h, w = depth_m.shape[-2:]
+    if (intr.width, intr.height) != (w, h):
+        intr = intr.scaled(w, h)
+    rot_z = torch.as_tensor(c2w, dtype=torch.float64)[:, 2, :3]  # (B, 3): world z of each axis
+    u = (torch.arange(w, dtype=torch.float64) - intr.cx) / intr.fx  # (W,) x per unit depth
+    v = (torch.arange(h, dtype=torch.float64) - intr.cy) / intr.fy  # (H,) y per unit depth
+    up = (rot_z[:, 0, None, None] * u[None, None, :] + rot_z[:, 1, None, None] * v[None, :, None]
+          + rot_z[:, 2, None, None])  # (B, H, W) world z per metre of depth  # fmt: skip
+    d = depth_m[:, 0].to(torch.float64)
+    valid = torch.isfinite(d) & (d > 0)
+    return torch.where(valid, d * up, 0.0)[:, None].float()
+
+
 class RGBDEncoder(nn.Module, Checkpointable):
     """RGB-D encoder-decoder giving segmentation logits and a feature map (see module doc)."""
 
@@ -127,7 +156,7 @@ class RGBDEncoder(nn.Module, Checkpointable):
         self.config = cfg = config or EncoderConfig()
         w, s = cfg.widths, cfg.stem_width
         self.rgb_stem = _conv_bn_relu(3, s, 7, 2)
-        self.depth_stem = _conv_bn_relu(1, s, 7, 2)
+        self.depth_stem = _conv_bn_relu(1 + int(cfg.height_input), s, 7, 2)
         self.pool = nn.MaxPool2d(3, 2, 1)
         self.layer1 = _stage(s, w[0], cfg.blocks[0], 1)
         self.layer2 = _stage(w[0], w[1], cfg.blocks[1], 2)
@@ -155,11 +184,19 @@ class RGBDEncoder(nn.Module, Checkpointable):
     def forward(
         self, rgb: torch.Tensor, depth_m: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """rgb: (B, 3, H, W) in [0, 1], depth_m: (B, 1, H, W) metres ->
-        (seg_logits (B, num_classes, H, W), feats (B, feat_dim, ceil(H/s), ceil(W/s)))."""
+        """rgb: (B, 3, H, W) in [0, 1], depth_m: (B, 1, H, W) metres (with ``height_input``
+        (B, 2, H, W), `depth_input`'s) -> (seg_logits (B, num_classes, H, W),
+        feats (B, feat_dim, ceil(H/s), ceil(W/s)))."""
         if rgb.shape[-2:] != depth_m.shape[-2:]:
             raise ValueError(
                 f"rgb {tuple(rgb.shape)} and depth {tuple(depth_m.shape)} differ in size"
+            )
+        want = 1 + int(self.config.height_input)
+        if depth_m.dim() != 4 or depth_m.shape[1] != want:
+            raise ValueError(
+                f"this encoder reads {want} depth channel(s) (height_input="
+                f"{self.config.height_input}), got depth {tuple(depth_m.shape)}"
+                + (": pass depth_input(depth_m, intr, c2w)" if want == 2 else "")
             )
         out_size = rgb.shape[-2:]
         rgb, depth_m = self.scale_input(rgb, depth_m)
@@ -171,6 +208,15 @@ class RGBDEncoder(nn.Module, Checkpointable):
                 feats, scale_factor=self.config.feat_upsample, mode="bilinear", align_corners=False
             )
         return logits, feats
+
+    def depth_input(
+        self, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor | np.ndarray
+    ) -> torch.Tensor:
+        """What this encoder reads for depth_m (B, 1, H, W): the depth itself, or with
+        ``height_input`` the depth and `height_above_camera` (B, 2, H, W)."""
+        if not self.config.height_input:
+            return depth_m
+        return torch.cat([depth_m, height_above_camera(depth_m, intr, c2w).to(depth_m.dtype)], 1)
 
     def scale_input(
         self, rgb: torch.Tensor, depth_m: torch.Tensor
@@ -189,7 +235,9 @@ class RGBDEncoder(nn.Module, Checkpointable):
         """The network on frames already at its input size: logits at that size, features at
         its 1 / out_stride, before ``feat_upsample`` (training's cheap path)."""
         x_rgb = (rgb - self.rgb_mean) / self.rgb_std
-        x_d = (depth_m - _DEPTH_MEAN_M) / _DEPTH_STD_M
+        x_d = (depth_m[:, :1] - _DEPTH_MEAN_M) / _DEPTH_STD_M
+        if self.config.height_input:  # metres above the camera: floor ~ -1.5, ceiling ~ +1
+            x_d = torch.cat([x_d, depth_m[:, 1:2] / _HEIGHT_SCALE_M], 1)
         stem = self.rgb_stem(x_rgb) + self.depth_stem(x_d)  # (B, s, H/2, W/2): RedNet's fusion
         e1 = self.layer1(self.pool(stem))  # (B, w0, H/4, W/4)
         e2 = self.layer2(e1)  # (B, w1, H/8, W/8)

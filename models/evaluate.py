@@ -160,7 +160,7 @@ def _egobuffer_answers(net: EgoBuffer, feats: torch.Tensor, q: torch.Tensor) -> 
 def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.Tensor, ...]:
     """`Pipeline.update_memory` for one encoder batch, keeping the encoder's outputs:
     (seg_logits (B, K, H, W), feats (B, feat_dim, h, w))."""
-    logits, feats = pipe.segment_and_encode(frames.rgb, frames.depth_m)
+    logits, feats = pipe.segment_and_encode(frames.rgb, frames.depth_m, frames.intr, frames.c2w)
     pipe._grow_for(state, feats, frames)
     proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom)
     pipe.memory_model.step(state, proj, pipe.cfg.memory_quant, pipe.cfg.height_gate_m)

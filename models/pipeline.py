@@ -259,15 +259,24 @@ class Pipeline:
             self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins, device
         )
 
-    def encode(self, rgb: torch.Tensor, depth_m: torch.Tensor) -> torch.Tensor:
-        """rgb (B, 3, H, W) in [0, 1], depth_m (B, 1, H, W) -> feats (B, feat_dim, h, w)."""
-        return self.segment_and_encode(rgb, depth_m)[1]
+    def encode(
+        self, rgb: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics | None = None,
+        c2w: torch.Tensor | None = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """rgb (B, 3, H, W) in [0, 1], depth_m (B, 1, H, W) -> feats (B, feat_dim, h, w).
+        ``intr`` and ``c2w`` (B, 4, 4): needed by an encoder with the height input."""
+        return self.segment_and_encode(rgb, depth_m, intr, c2w)[1]
 
     def segment_and_encode(
-        self, rgb: torch.Tensor, depth_m: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, rgb: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics | None = None,
+        c2w: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
         """The encoder's (seg_logits (B, 13, H, W), feats (B, feat_dim, h, w)), float32,
-        on the fast or the reference path."""
+        on the fast or the reference path (`encode`'s arguments)."""
+        if self.encoder.config.height_input:
+            if intr is None or c2w is None:
+                raise ValueError("this encoder reads each pixel's height: pass intr and c2w")
+            depth_m = self.encoder.depth_input(depth_m, intr, c2w)
         if not self.fast:
             return self.encoder(rgb, depth_m)
         cl = torch.channels_last
@@ -299,7 +308,7 @@ class Pipeline:
         """Add frames to a tour's memory (in place; returned for chaining)."""
         for lo in range(0, len(frames), self.cfg.encode_batch):
             part = frames.slice(lo, lo + self.cfg.encode_batch)
-            feats = self.encode(part.rgb, part.depth_m)  # (b, feat_dim, h, w)
+            feats = self.encode(part.rgb, part.depth_m, part.intr, part.c2w)  # (b, C, h, w)
             self._grow_for(state, feats, part)
             proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom)
             self.memory_model.step(state, proj, self.cfg.memory_quant, self.cfg.height_gate_m)

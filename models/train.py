@@ -225,7 +225,7 @@ def _eval_encoder(model: RGBDEncoder, house: HouseData, n: int = 48) -> dict[str
     preds = []
     with torch.no_grad(), _autocast():
         for lo in range(0, n, 8):
-            rgb, depth = house.tensors(idx[lo : lo + 8])
+            rgb, depth = house.tensors(idx[lo : lo + 8], model.config.height_input)
             preds.append(model(rgb, depth)[0].float().argmax(1).numpy())
     model.train()
     return _seg_iou(np.concatenate(preds), house.labels[idx])
@@ -279,15 +279,19 @@ def train_encoder(
     crop: tuple[int, int] | None = None,
     input_scale: float = 0.5,
     recolour: float = 0.0,
+    height_input: bool = False,
 ) -> dict:
     """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows);
-    ``recolour``: `recolour_categories`' probability (0: off, as the shipped encoder)."""
+    ``recolour``: `recolour_categories`' probability (0: off, as the shipped encoder);
+    ``height_input``: `EncoderConfig.height_input` (off in the shipped encoder)."""
     st = _Stage("encoder", out, minutes, say)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     # 240x320 frames run at 120x160 with the whole view as context; features at stride 2 of
     # that, enlarged bilinearly to 120x160 for the projection
-    cfg = EncoderConfig(input_scale=input_scale, out_stride=2, feat_upsample=2)
+    cfg = EncoderConfig(
+        input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input
+    )
     model = RGBDEncoder(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     mods = {"model": model, "opt": opt}
@@ -301,7 +305,7 @@ def train_encoder(
             weight = _class_weights(house.labels)
         for _ in range(30):
             idx = rng.choice(len(house), batch, replace=False)
-            rgb, depth = house.tensors(idx)
+            rgb, depth = house.tensors(idx, height_input)
             labels = torch.from_numpy(house.labels[idx].astype(np.int64))
             if crop is not None:  # a random window at full scale: 4x cheaper, same pixel size
                 ch, cw = crop
@@ -341,6 +345,7 @@ def train_encoder(
         "val": quality,
         "final_loss": float(np.mean(losses[-50:])) if losses else None,
         "recolour": recolour,
+        "height_input": height_input,
     }
 
 
@@ -351,7 +356,7 @@ def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder, chunk: 
     """Encoder features of a short tour's frames (``chunk`` frames a pass), and its
     ground-truth semantic crop."""
     idx = np.arange(t.start, t.start + t.length)
-    rgb, depth = house.tensors(idx)
+    rgb, depth = house.tensors(idx, encoder.config.height_input)
     with torch.no_grad(), _autocast():
         parts = [encoder(rgb[i : i + chunk], depth[i : i + chunk])[1].float()
                  for i in range(0, len(idx), chunk)]  # fmt: skip
@@ -360,7 +365,7 @@ def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder, chunk: 
     sem = np.zeros((size, size), np.int64)
     g = house.gt.semantic_map[t.row0 : t.row0 + size, t.col0 : t.col0 + size]
     sem[: g.shape[0], : g.shape[1]] = g
-    return feats, depth, torch.from_numpy(house.model_poses()[idx]), torch.from_numpy(sem)
+    return feats, depth[:, :1], torch.from_numpy(house.model_poses()[idx]), torch.from_numpy(sem)
 
 
 def _short_tours(
@@ -963,6 +968,7 @@ def train(
     restart: bool = False,
     pose_noise: str = "none",
     encoder_recolour: float = 0.0,
+    encoder_height: bool = False,
 ) -> dict:
     """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
     ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
@@ -996,7 +1002,7 @@ def train(
         t0 = time.time()
         extra = {"pose_noise": pose_noise}
         if stage == "encoder":
-            extra = {"recolour": encoder_recolour}
+            extra = {"recolour": encoder_recolour, "height_input": encoder_height}
         result = fns[stage](data, out, minutes[stage], say, **extra)
         if stage != "encoder":
             result["pose_noise"] = pose_noise

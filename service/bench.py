@@ -104,7 +104,7 @@ def ingest_in_process(
             t0 = time.perf_counter()
             f = _frames(frames[lo : lo + batch])
             t1 = time.perf_counter()
-            feats = pipe.encode(f.rgb, f.depth_m)
+            feats = pipe.encode(f.rgb, f.depth_m, f.intr, f.c2w)
             t2 = time.perf_counter()
             pipe._grow_for(state, feats, f)
             proj = pipe.project(feats, f.depth_m, f.intr, f.c2w, state.geom)

@@ -173,7 +173,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     record = train(args.data, args.out, stages, minutes, say, restart=args.restart,
                    pose_noise=str(PoseNoise.parse(args.pose_noise)),
-                   encoder_recolour=args.encoder_recolour)  # fmt: skip
+                   encoder_recolour=args.encoder_recolour,
+                   encoder_height=args.encoder_height)  # fmt: skip
     print(json.dumps(record))
     return 0
 
@@ -557,6 +558,12 @@ def _parser() -> argparse.ArgumentParser:
         default=0.0,
         help="probability that a category seen in a training frame gets a random colour of "
         "its own (default 0: the shipped encoder's recipe)",
+    )
+    tr.add_argument(
+        "--encoder-height",
+        action="store_true",
+        help="the encoder also reads each pixel's height above the camera (off in the shipped "
+        "encoder)",
     )
     tr.add_argument("--memory-minutes", type=float, default=47.0)
     tr.add_argument("--context-minutes", type=float, default=30.0)

@@ -26,7 +26,8 @@ def main(weights: str, tours: list[str], n: int = 64) -> None:
         house = load_house(tour, 5, None, False)
         idx = np.linspace(0, len(house) - 1, n).astype(int)
         with torch.no_grad():
-            pred = np.concatenate([model(*house.tensors(idx[lo : lo + 8]))[0].argmax(1).numpy()
+            h = model.config.height_input
+            pred = np.concatenate([model(*house.tensors(idx[lo : lo + 8], h))[0].argmax(1).numpy()
                                    for lo in range(0, n, 8)])  # fmt: skip
         target = house.labels[idx]
         q = _seg_iou(pred, target)

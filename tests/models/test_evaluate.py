@@ -13,6 +13,7 @@ import torch
 
 from models._evalmodels import RandomSizes
 from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode
+from models.encoder import RGBDEncoder
 from models.evaluate import Method, _egobuffer_answers, _ingest, _map_input, evaluate
 from models.metrics import (
     EgoSampling,
@@ -128,9 +129,13 @@ def test_egobuffer_chunk_answers_equal_the_forward_pass(mode: EgoBufferMode) -> 
     torch.testing.assert_close(got, want)
 
 
-def test_ingest_equals_update_memory_and_map_input_equals_memory_input() -> None:
-    """test that ingesting with the encoder outputs kept builds the memory update_memory does."""
+@pytest.mark.parametrize("heights", [False, True])
+def test_ingest_equals_update_memory_and_map_input_equals_memory_input(heights: bool) -> None:
+    """test that ingesting with the encoder outputs kept builds the memory update_memory does
+    (with an encoder reading heights too)."""
     pipe = tiny_pipeline()
+    if heights:
+        pipe.encoder = RGBDEncoder(replace(TINY_ENCODER, height_input=True)).eval()
     f = random_frames(10)
     c2w = f.c2w.clone()
     c2w[:, :2, 3] *= 0.2  # cameras within 0.4 m and depth within 1 m: a small map, fast

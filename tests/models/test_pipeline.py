@@ -193,3 +193,35 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     if timing:
         assert torch.equal(fast[0], untimed[0])  # a spatial question: no timing
         assert not torch.allclose(fast[2:], untimed[2:])
+
+
+def test_a_pipeline_whose_encoder_reads_heights_ingests_and_answers(tmp_path) -> None:
+    """test that a pipeline with the encoder's height input builds the same memory from a
+    tour in one call and frame by frame, comes back from its folder with the input, answers,
+    and that its encode refuses frames without intrinsics and poses."""
+    import dataclasses
+
+    from tests.models._model_helpers import TINY_ENCODER, TINY_MEMORY
+
+    pipe = Pipeline.random_init(dataclasses.replace(TINY_ENCODER, height_input=True),
+                                TINY_MEMORY, lingunet_width=8)  # fmt: skip
+    pipe.encoder.eval()
+    fr = random_frames(4, seed=5)
+    whole = pipe.update_memory(pipe.new_state(), fr)
+    one = pipe.new_state()
+    for i in range(len(fr)):
+        pipe.update_memory(one, fr.slice(i, i + 1))
+    assert whole.geom == one.geom
+    torch.testing.assert_close(whole.features, one.features)
+    pipe.save_dir(tmp_path)
+    back = Pipeline.from_dir(tmp_path)
+    assert back.encoder.config.height_input
+    q = "where did you last see the table?"
+    again = back.update_memory(back.new_state(), fr)
+    assert torch.equal(pipe.answer(whole, q), back.answer(again, q))
+    with pytest.raises(ValueError, match="intr and c2w"):
+        pipe.encode(fr.rgb, fr.depth_m)
+    feats = pipe.encode(fr.rgb, fr.depth_m, fr.intr, fr.c2w)
+    lifted = fr.c2w.clone()
+    lifted[:, 2, 3] += 1.0  # the camera higher: the same heights above it, the same features
+    assert torch.equal(feats, pipe.encode(fr.rgb, fr.depth_m, fr.intr, lifted))

@@ -117,6 +117,38 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert SceneMemoryModel.from_checkpoint(out / "memory.safetensors").context is None
 
 
+def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
+    """test that `emqa train --stage encoder --encoder-height` writes an encoder with the
+    height input, and that the later stages' features of a short tour come from it (depth
+    and heights in, the plain depth out for the projection)."""
+    from models.data import load_house
+    from models.encoder import RGBDEncoder
+    from models.train import _short_tours, _window_inputs, train
+    from service.cli import main
+    from sim.house import HouseConfig
+    from sim.world import WorldConfig, write_tour
+
+    small = WorldConfig(width=160, height=120, house=HouseConfig(max_rooms=3, max_area_m2=50.0))
+    (tmp_path / "data" / "train").mkdir(parents=True)
+    (tmp_path / "data" / "val").mkdir()
+    write_tour(3, tmp_path / "data/train/t.mcap", "train", small, max_frames=30)
+    write_tour(501, tmp_path / "data/val/v.mcap", "val", small, max_frames=20)
+    out = tmp_path / "w"
+    record = train(tmp_path / "data", out, ["encoder"], {"encoder": 0.01}, [].append,
+                   encoder_height=True)  # fmt: skip
+    assert record["encoder"]["height_input"] is True and "miou" in record["encoder"]["val"]
+    enc = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
+    assert enc.config.height_input and enc.depth_stem[0].in_channels == 2
+    house = load_house(tmp_path / "data/train/t.mcap", observed=False)
+    depth = house.tensors([0, 5], height=True)[1]
+    assert depth.shape == (2, 2, 120, 160) and torch.equal(depth[:, :1], house.tensors([0, 5])[1])
+    t = _short_tours(house, np.random.default_rng(0), 1, length=4, size=60)[0]
+    feats, d1 = _window_inputs(house, t, enc)[:2]
+    assert feats.shape[:2] == (4, enc.config.feat_dim) and d1.shape == (4, 1, 120, 160)
+    assert main(["train", "--data", str(tmp_path / "data"), "--out", str(out), "--stage",
+                 "encoder", "--encoder-height"]) == 0  # fmt: skip
+
+
 def _assert_only_the_decoder_moved(before, after) -> None:
     """The GRU's parameters equal, every decoder parameter the two share changed."""
     b, a = dict(before.named_parameters()), dict(after.named_parameters())
