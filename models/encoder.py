@@ -131,19 +131,20 @@ def height_above_camera(
 ) -> torch.Tensor:
     """(B, 1, H, W) float32: each pixel's world z minus its camera's, in metres (0 where the
     depth is invalid). depth_m (B, 1, H, W) metres, ``intr`` of any resolution (scaled to H x W),
-    c2w (B, 4, 4) camera-to-world (world +z up). Computed in float64, as
-    `storage.conventions.backproject`."""
+    c2w (B, 4, 4) camera-to-world (world +z up). float32 throughout (a micrometre at 10 m;
+    float64 made it a tenth of a training step)."""
     h, w = depth_m.shape[-2:]
     if (intr.width, intr.height) != (w, h):
         intr = intr.scaled(w, h)
-    rot_z = torch.as_tensor(c2w, dtype=torch.float64)[:, 2, :3]  # (B, 3): world z of each axis
+    rot_z = torch.as_tensor(c2w)[:, 2, :3].to(torch.float64)  # (B, 3): world z of each axis
     u = (torch.arange(w, dtype=torch.float64) - intr.cx) / intr.fx  # (W,) x per unit depth
     v = (torch.arange(h, dtype=torch.float64) - intr.cy) / intr.fy  # (H,) y per unit depth
-    up = (rot_z[:, 0, None, None] * u[None, None, :] + rot_z[:, 1, None, None] * v[None, :, None]
-          + rot_z[:, 2, None, None])  # (B, H, W) world z per metre of depth  # fmt: skip
-    d = depth_m[:, 0].to(torch.float64)
+    col = (rot_z[:, :1] * u).float()[:, None, :]  # (B, 1, W)
+    row = (rot_z[:, 1:2] * v + rot_z[:, 2:3]).float()[:, :, None]  # (B, H, 1)
+    d = depth_m[:, 0].float()
+    up = d * (col + row)  # (B, H, W): world z above the camera
     valid = torch.isfinite(d) & (d > 0)
-    return torch.where(valid, d * up, 0.0)[:, None].float()
+    return torch.where(valid, up, 0.0)[:, None]
 
 
 class RGBDEncoder(nn.Module, Checkpointable):

@@ -53,9 +53,13 @@ def _cmd_sim_tour(args: argparse.Namespace) -> int:
 def _cmd_sim_dataset(args: argparse.Namespace) -> int:
     from sim.world import WorldConfig, write_tour
 
+    if not 0.0 <= args.model_variety < 0.5:
+        sys.stderr.write(f"emqa: error: --model-variety must be in [0, 0.5), not "
+                         f"{args.model_variety}\n")  # fmt: skip
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = WorldConfig(width=args.width, height=args.height)
+    cfg = WorldConfig(width=args.width, height=args.height, model_variety=args.model_variety)
     for k in range(args.houses):
         seed = args.seed_base + k
         path = out / f"{args.split}-{seed:05d}.mcap"
@@ -533,6 +537,13 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--width", type=int, default=320)
     ds.add_argument("--height", type=int, default=240)
     ds.add_argument("--max-frames", type=int, default=None)
+    ds.add_argument(
+        "--model-variety",
+        type=float,
+        default=0.0,
+        help="each placed model stretched per axis within 1 +- V and its colours scaled per "
+        "channel within 1 +- 2V (training data; default 0: the catalog models as they are)",
+    )
     ds.add_argument("--overwrite", action="store_true")
     ds.set_defaults(func=_cmd_sim_dataset)
     pics = sim.add_parser("pictures", help="frames and a ground-truth map with the tour, as PNG")

@@ -52,6 +52,27 @@ class Mesh:
     def triangles(self) -> int:
         return sum(p.triangles for p in self.parts)
 
+    def varied(
+        self, scale: tuple[float, float, float], gains: tuple[float, float, float]
+    ) -> Mesh:  # fmt: skip
+        """A new mesh stretched by ``scale`` along its local x, y and z (normals transformed
+        as normals: divided by the scale, made unit again) whose materials' colours and
+        textures are multiplied by ``gains`` per channel (clipped); ``self`` is unchanged."""
+        s = np.asarray(scale, np.float32)
+        g = np.asarray(gains, np.float32)
+        parts = []
+        for p in self.parts:
+            n = p.normals / s
+            n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            m = p.material
+            color = tuple(float(c) for c in np.clip(np.asarray(m.color) * g, 0.0, 1.0))
+            tex = None
+            if m.texture is not None:
+                tex = np.clip(m.texture.astype(np.float32) * g, 0, 255).round().astype(np.uint8)
+            parts.append(MeshPart((p.positions * s).astype(np.float32), n.astype(np.float32),
+                                  p.uvs, Material(color, tex, m.name)))  # fmt: skip
+        return Mesh(parts)
+
 
 @dataclass
 class SceneObject:

@@ -4,6 +4,10 @@ Rules: room types decide the pieces (beds in bedrooms, sinks in kitchens and bat
 along kitchen walls); pieces that stand against walls get their back (+y local) to a wall; nothing
 overlaps; the space in front of every door stays clear; each room keeps a connected walkable floor.
 Cushions lie on sofas, beds and armchairs, at the height of the surface under them.
+With ``variety`` > 0 (training data, `sim.world.WorldConfig.model_variety`) each placed model is
+a variant of its catalog model: stretched along each axis by its own factor in
+[1 - variety, 1 + variety] and its colours multiplied per channel by factors in
+[1 - 2 variety, 1 + 2 variety], so that a category's few training models stand for many.
 """
 
 from __future__ import annotations
@@ -275,14 +279,34 @@ def _place_cushions(
     return out
 
 
+def _variant(
+    rng: np.random.Generator, variety: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+    """(scale, colour gains) of one placed model, or None when ``variety`` is 0 (no draw, so
+    worlds without variety are as before)."""
+    if variety <= 0:
+        return None
+    scale = rng.uniform(1 - variety, 1 + variety, 3)
+    gains = rng.uniform(1 - 2 * variety, 1 + 2 * variety, 3)
+    return tuple(scale.tolist()), tuple(gains.tolist())  # type: ignore[return-value]
+
+
+def _model_mesh(furniture: object, model: object, variant) -> Mesh:
+    mesh = furniture.load_mesh(model)  # type: ignore[attr-defined]
+    return mesh if variant is None else mesh.varied(*variant)
+
+
 def furnish(
-    house: House, rng: np.random.Generator, pool: str, furniture: object
+    house: House, rng: np.random.Generator, pool: str, furniture: object, variety: float = 0.0
 ) -> list[Placement]:
-    """Furniture for every room of ``house`` from the ``pool`` ("train", "val", "test").
+    """Furniture for every room of ``house`` from the ``pool`` ("train", "val", "test"); with
+    ``variety``, each placed model a variant of its catalog model (module doc).
 
     ``furniture`` is the ``sim.furniture`` module (``models_for``, ``load_mesh``, ``make_cushion``,
     ``make_counter``).
     """
+    if not 0.0 <= variety < 0.5:
+        raise ValueError(f"variety must be in [0, 0.5), not {variety}")
     placed: list[Placement] = []
     next_id = 1
     for room in house.rooms:
@@ -291,7 +315,8 @@ def furnish(
             if rng.random() >= prob:
                 continue
             for _ in range(int(rng.integers(cmin, cmax + 1))):
-                p = _place_one(space, room, category, wall, rng, pool, furniture, next_id)
+                p = _place_one(space, room, category, wall, rng, pool, furniture, next_id,
+                               variety)  # fmt: skip
                 if p is None:
                     continue
                 placed.append(p)
@@ -301,11 +326,13 @@ def furnish(
                         placed.append(cushion)
                         next_id += 1
         if room.type is RoomType.KITCHEN:
-            table = _place_one(space, room, "table", False, rng, pool, furniture, next_id)
+            table = _place_one(space, room, "table", False, rng, pool, furniture, next_id,
+                               variety)  # fmt: skip
             if table is not None:
                 placed.append(table)
                 next_id += 1
-                for chair in _chairs_around(space, room, table, rng, pool, furniture, next_id):
+                chairs = _chairs_around(space, room, table, rng, pool, furniture, next_id, variety)
+                for chair in chairs:
                     placed.append(chair)
                     next_id += 1
     return placed
@@ -320,8 +347,10 @@ def _place_one(
     pool: str,
     furniture: object,
     instance_id: int,
+    variety: float = 0.0,
 ) -> Placement | None:
-    """Try random models and poses until one fits; None when the room has no place for it."""
+    """Try random models (variants, with ``variety``) and poses until one fits; None when the
+    room has no place for it."""
     if category == "counter":
         return _place_counter(space, room, rng, furniture, instance_id)
     models = furniture.models_for(category, pool)  # type: ignore[attr-defined]
@@ -329,7 +358,9 @@ def _place_one(
         return None
     for _ in range(_MAX_TRIES):
         m = models[int(rng.integers(len(models)))]
-        w, d = m.width_m, m.depth_m
+        variant = _variant(rng, variety)
+        sx, sy, sz = (1.0, 1.0, 1.0) if variant is None else variant[0]
+        w, d, h = m.width_m * sx, m.depth_m * sy, m.height_m * sz
         if wall:
             x, y, yaw = _wall_pose(space, int(rng.integers(4)), float(rng.random()), w, d)
         else:
@@ -350,12 +381,12 @@ def _place_one(
             y,
             m.elevation_m,
             yaw,
-            (w, d, m.height_m),
+            (w, d, h),
             None,
         )  # type: ignore[arg-type]
         fp = p.footprint
         if space.fits(fp) and space.still_walkable(fp):
-            p.mesh = furniture.load_mesh(m)  # type: ignore[attr-defined]
+            p.mesh = _model_mesh(furniture, m, variant)
             space.taken.append(fp)
             return p
     return None
@@ -402,19 +433,23 @@ def _chairs_around(
     pool: str,
     furniture: object,
     next_id: int,
+    variety: float = 0.0,
 ) -> list[Placement]:
-    """Two to four chairs facing a table from its sides."""
+    """Two to four chairs facing a table from its sides (one model, one variant for all)."""
     models = furniture.models_for("chair", pool)  # type: ignore[attr-defined]
     if not models:
         return []
     m = models[int(rng.integers(len(models)))]
+    variant = _variant(rng, variety)
+    sx, sy, sz = (1.0, 1.0, 1.0) if variant is None else variant[0]
+    w, d, h = m.width_m * sx, m.depth_m * sy, m.height_m * sz
     fp = table.footprint
     cx, cy = (fp.x0 + fp.x1) / 2, (fp.y0 + fp.y1) / 2
     sides = [  # (x, y, yaw): the chair's front (-y local) faces the table
-        (cx, fp.y0 - m.depth_m / 2 + 0.1, 0.0),
-        (cx, fp.y1 + m.depth_m / 2 - 0.1, math.pi),
-        (fp.x0 - m.depth_m / 2 + 0.1, cy, -math.pi / 2),
-        (fp.x1 + m.depth_m / 2 - 0.1, cy, math.pi / 2),
+        (cx, fp.y0 - d / 2 + 0.1, 0.0),
+        (cx, fp.y1 + d / 2 - 0.1, math.pi),
+        (fp.x0 - d / 2 + 0.1, cy, -math.pi / 2),
+        (fp.x1 + d / 2 - 0.1, cy, math.pi / 2),
     ]
     want = int(rng.integers(2, 5))
     out: list[Placement] = []
@@ -431,7 +466,7 @@ def _chairs_around(
             y,
             m.elevation_m,
             yaw,
-            (m.width_m, m.depth_m, m.height_m),
+            (w, d, h),
             None,
         )  # type: ignore[arg-type]
         cfp = p.footprint
@@ -441,7 +476,7 @@ def _chairs_around(
             and not any(cfp.overlaps(k) for k in space.keep_clear)
             and space.still_walkable(cfp)
         ):
-            p.mesh = furniture.load_mesh(m)  # type: ignore[attr-defined]
+            p.mesh = _model_mesh(furniture, m, variant)
             space.taken.append(cfp)
             out.append(p)
     return out

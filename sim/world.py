@@ -40,6 +40,10 @@ class WorldConfig:
     cell_m: float = CELL_M
     house: HouseConfig = field(default_factory=HouseConfig)
     tour: TourConfig = field(default_factory=TourConfig)
+    # each placed model a variant of its catalog model (sim.placement): its scale per axis
+    # within 1 +- model_variety, its colours per channel within 1 +- 2 model_variety; for
+    # training data (0: the catalog models as they are, as val and test tours are made)
+    model_variety: float = 0.0
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -73,7 +77,7 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
     cfg = config or WorldConfig()
     house = generate_house(seed, cfg.house)
     rng = np.random.default_rng([seed, SPLITS.index(split), 0xF0])
-    placements = furnish(house, rng, split, furniture)
+    placements = furnish(house, rng, split, furniture, cfg.model_variety)
     objects = build_structure(house, rng, textures) + to_scene_objects(placements)
     ceiling = cfg.house.wall_height_m
     lighting = Lighting.random(rng, [r.rect.centre for r in house.rooms], ceiling)
@@ -123,6 +127,7 @@ def write_tour(
                 "hfov_deg": str(cfg.hfov_deg),
                 "rooms": str(len(world.house.rooms)),
                 "area_m2": f"{world.house.area_m2:.2f}",
+                **({"model_variety": str(cfg.model_variety)} if cfg.model_variety else {}),
             },
         )
         for i in range(n):

@@ -103,3 +103,64 @@ def test_rendering_is_deterministic(small_world):
             outs.append((f.rgb.copy(), f.depth_m.copy(), f.instance.copy()))
     for a, b in zip(outs[0], outs[1], strict=True):
         assert np.array_equal(a, b)
+
+
+def test_a_varied_mesh_is_stretched_recoloured_and_leaves_the_original_alone():
+    """test that Mesh.varied scales positions per axis, keeps normals unit and normal to the
+    stretched surfaces, multiplies colours and textures by the gains (clipped), and copies."""
+    from sim.mesh import Material, Mesh, MeshPart
+
+    # one triangle in the plane x + y = 1 (normal (1, 1, 0) / sqrt 2)
+    pos = np.array([[1, 0, 0], [0, 1, 0], [0, 1, 1]], np.float32)
+    nrm = np.tile(np.array([[1, 1, 0]], np.float32) / np.sqrt(2), (3, 1))
+    tex = np.full((2, 2, 3), 200, np.uint8)
+    mesh = Mesh([MeshPart(pos, nrm, np.zeros((3, 2), np.float32),
+                          Material((0.5, 0.9, 0.2), tex, "m"))])  # fmt: skip
+    v = mesh.varied((2.0, 1.0, 0.5), (1.2, 1.4, 0.5))
+    p = v.parts[0]
+    np.testing.assert_allclose(p.positions, pos * [2.0, 1.0, 0.5])
+    # the stretched plane x / 2 + y = 1 has normal (1/2, 1, 0), made unit
+    want = np.array([0.5, 1.0, 0.0]) / np.linalg.norm([0.5, 1.0, 0.0])
+    np.testing.assert_allclose(p.normals, np.tile(want, (3, 1)), atol=1e-6)
+    edges = p.positions[1:] - p.positions[0]
+    np.testing.assert_allclose(edges @ p.normals[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(p.material.color, (0.6, 1.0, 0.1), atol=1e-6)
+    assert p.material.texture[0, 0].tolist() == [240, 255, 100] and tex[0, 0, 0] == 200
+    assert np.array_equal(mesh.parts[0].positions, pos)
+
+
+def test_model_variety_makes_each_placed_model_a_variant_of_its_catalog_model():
+    """test that with model_variety each placed catalog model has its own size within the
+    stated factors of the catalog's, its mesh filling that box, while the house is the same;
+    without it, the catalog sizes; and that out-of-range values are refused (the CLI with
+    exit code 2)."""
+    import dataclasses
+
+    import pytest
+
+    from service.cli import main
+    from sim import furniture
+    from sim.world import generate_world
+
+    plain = generate_world(5, "train", SMALL)
+    varied = generate_world(5, "train", dataclasses.replace(SMALL, model_variety=0.2))
+    assert plain.house == varied.house
+    catalog = {m.key: m for m in furniture.catalog()}
+    stretched = 0
+    for world in (plain, varied):
+        for p in world.placements:
+            if p.key not in catalog or catalog[p.key].library == furniture.PROCEDURAL:
+                continue
+            m = catalog[p.key]
+            f = np.array(p.size) / [m.width_m, m.depth_m, m.height_m]
+            if world is plain:
+                np.testing.assert_allclose(f, 1.0)
+                continue
+            assert np.all((f > 0.8 - 1e-9) & (f < 1.2 + 1e-9)), (p.key, f)
+            lo, hi = p.mesh.bounds()
+            np.testing.assert_allclose(hi - lo, p.size, rtol=0.02, atol=0.01)
+            stretched += int(np.abs(f - 1).max() > 0.02)
+    assert stretched >= 3
+    with pytest.raises(ValueError, match="variety"):
+        generate_world(5, "train", dataclasses.replace(SMALL, model_variety=0.7))
+    assert main(["sim", "dataset", "--houses", "1", "--out", "x", "--model-variety", "0.5"]) == 2
