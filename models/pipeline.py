@@ -67,19 +67,42 @@ CHECKPOINT_FILES = {
 PIPELINE_FILE = "pipeline.json"
 
 
+_BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})  # /proc/cpuinfo's (x86, ARM)
+
+
 @functools.cache
 def native_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX, as oneDNN reports it): the
-    fast path's autocast. Elsewhere bf16 is emulated and an answer was measured 11x slower than
-    in fp32 (a 2-core AVX2 EPYC: 30 questions on a 450x400 map, 10.0 against 0.85 s), so the
-    fast path keeps fp32 there. ``EMQA_BF16=0|1`` overrides the check."""
+    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX): the fast path's and the
+    training's autocast. Elsewhere bf16 is emulated and slower than fp32: an answer 11x (a
+    2-core AVX2 EPYC: 30 questions on a 450x400 map, 10.0 against 0.85 s); on a 2-core AVX-512
+    Xeon without BF16, the encoder 1.5x a frame, an answer 1.45x and an encoder training step
+    1.35x (docs/performance.md), so fp32 is kept there. On Linux the CPU's flags decide (oneDNN's
+    `_is_mkldnn_bf16_supported` also says yes for plain AVX-512, where it emulates bf16);
+    elsewhere oneDNN's answer. ``EMQA_BF16=0|1`` overrides the check."""
     forced = os.environ.get("EMQA_BF16")
     if forced in ("0", "1"):
         return forced == "1"
+    flags = _cpu_flags()
+    if flags is not None:
+        return bool(flags & _BF16_FLAGS)
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+def _cpu_flags(path: str = "/proc/cpuinfo") -> frozenset[str] | None:
+    """The first CPU's feature flags as the Linux kernel lists them; None where there is no
+    such file (not Linux) or it lists none (some ARM kernels name them "Features")."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("flags", "Features"):
+                    return frozenset(value.split())
+    except OSError:
+        return None
+    return None
 
 
 class OutputSpace(StrEnum):

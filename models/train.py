@@ -252,20 +252,22 @@ def recolour_categories(
     rgb (B, 3, H, W) in [0, 1], labels (B, H, W); returns a new tensor."""
     if p <= 0:
         return rgb
-    out = rgb.clone()
-    for b in range(rgb.shape[0]):
-        for c in torch.unique(labels[b]).tolist():
-            if rng.random() >= p:
-                continue
-            mask = labels[b] == c  # (H, W)
-            perm = torch.eye(3)[torch.from_numpy(rng.permutation(3))]
-            mix = torch.eye(3) + float(rng.uniform(0, 1)) * (perm - torch.eye(3))
-            mix = mix * torch.from_numpy(rng.uniform(0.6, 1.4, (3, 1))).float()
-            px = out[b][:, mask]  # (3, n)
-            px = mix @ px
-            px = px + float(rng.uniform(0, 0.5)) * (px.mean(0, keepdim=True) - px)
-            out[b][:, mask] = px.clamp(0, 1)
-    return out
+    n, k = rgb.shape[0], int(labels.max()) + 1
+    flat = labels + k * torch.arange(n)[:, None, None]  # (B, H, W): each pixel's (frame, class)
+    present = torch.bincount(flat.reshape(-1), minlength=n * k).view(n, k) > 0
+    mix = torch.eye(3).repeat(n, k, 1, 1)  # (B, K, 3, 3): the identity where not recoloured
+    pull = torch.zeros(n, k)
+    for b, c in present.nonzero().tolist():
+        if rng.random() >= p:
+            continue
+        perm = torch.eye(3)[torch.from_numpy(rng.permutation(3))]
+        m = torch.eye(3) + float(rng.uniform(0, 1)) * (perm - torch.eye(3))
+        mix[b, c] = m * torch.from_numpy(rng.uniform(0.6, 1.4, (3, 1))).float()
+        pull[b, c] = float(rng.uniform(0, 0.5))
+    px = rgb.permute(0, 2, 3, 1)  # (B, H, W, 3)
+    y = torch.einsum("bhwij,bhwj->bhwi", mix.view(n * k, 3, 3)[flat], px)  # exact for I
+    y = y + pull.view(-1)[flat][..., None] * (y.mean(-1, keepdim=True) - y)
+    return y.clamp(0, 1).permute(0, 3, 1, 2).contiguous()
 
 
 def train_encoder(
@@ -304,7 +306,7 @@ def train_encoder(
         if weight is None:
             weight = _class_weights(house.labels)
         for _ in range(30):
-            idx = rng.choice(len(house), batch, replace=False)
+            idx = rng.choice(len(house), min(batch, len(house)), replace=False)  # short tours
             rgb, depth = house.tensors(idx, height_input)
             labels = torch.from_numpy(house.labels[idx].astype(np.int64))
             if crop is not None:  # a random window at full scale: 4x cheaper, same pixel size

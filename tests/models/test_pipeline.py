@@ -225,3 +225,38 @@ def test_a_pipeline_whose_encoder_reads_heights_ingests_and_answers(tmp_path) ->
     lifted = fr.c2w.clone()
     lifted[:, 2, 3] += 1.0  # the camera higher: the same heights above it, the same features
     assert torch.equal(feats, pipe.encode(fr.rgb, fr.depth_m, fr.intr, lifted))
+
+
+def test_bf16_counts_as_native_only_where_the_cpu_flags_say_so(tmp_path, monkeypatch) -> None:
+    """test that the fast path's bf16 check reads the CPU's flags (an AVX-512 Xeon without
+    BF16, where oneDNN emulates bf16 and says it is supported, gets fp32; AVX512-BF16 or AMX
+    gets bf16), that a missing cpuinfo leaves it to oneDNN, and that EMQA_BF16 overrides it."""
+    from models import pipeline
+
+    real = pipeline._cpu_flags
+
+    def check(text: str | None) -> bool:
+        path = tmp_path / "cpuinfo"
+        if text is None:
+            path.unlink(missing_ok=True)
+        else:
+            path.write_text(text)
+        monkeypatch.setattr(pipeline, "_cpu_flags", lambda: real(str(path)))
+        pipeline.native_bf16.cache_clear()
+        try:
+            return pipeline.native_bf16()
+        finally:
+            pipeline.native_bf16.cache_clear()
+
+    monkeypatch.delenv("EMQA_BF16", raising=False)
+    xeon = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512bw avx512vl\n\nprocessor\t: 1\n"
+    assert check(xeon) is False
+    assert check(xeon.replace("avx512vl", "avx512vl avx512_bf16")) is True
+    assert check(xeon.replace("avx512vl", "amx_tile amx_bf16")) is True
+    assert real(str(tmp_path / "nowhere")) is None
+    onednn = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    assert check(None) is onednn
+    monkeypatch.setenv("EMQA_BF16", "1")
+    assert check(xeon) is True
+    monkeypatch.setenv("EMQA_BF16", "0")
+    assert check(xeon.replace("avx512vl", "amx_bf16")) is False
