@@ -33,7 +33,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -175,14 +175,27 @@ def _grow_into(
     return out
 
 
+HOUSE_CACHE_BYTES = 6 << 30  # loaded houses kept for the next pass (`_houses`)
+
+
 def _houses(
-    folder: Path, rng: np.random.Generator, every: int, observed: bool, pose_noise: str = "none"
+    folder: Path,
+    rng: np.random.Generator,
+    every: int,
+    observed: bool,
+    pose_noise: str = "none",
+    cache_bytes: int = HOUSE_CACHE_BYTES,
 ):
     """Endless shuffled stream of loaded houses, the next one loading in a thread; the folder is
-    listed again after each pass, so tours written meanwhile join in. ``pose_noise``: the
-    models see noisy poses (a new draw each time a house comes round)."""
+    listed again after each pass, so tours written meanwhile join in. Houses are kept in memory
+    while they fit in ``cache_bytes`` (the arrays' sizes), so that later passes do not decode
+    the tours again (a 500-frame house took ~10 s of the 2 cores' time, a third of what its 30
+    encoder steps took on a 2-core Xeon). ``pose_noise``: the models see noisy poses (a new
+    draw each time a house comes round)."""
     pool = ThreadPoolExecutor(1)
     order: list[Path] = []
+    kept: dict[Path, HouseData] = {}
+    kept_bytes = 0
 
     def nxt() -> Path:
         if not order:
@@ -190,13 +203,29 @@ def _houses(
             order.extend(files[i] for i in rng.permutation(len(files)))
         return order.pop()
 
-    fut = pool.submit(load_house, nxt(), every, None, observed)
+    def fetch(path: Path):
+        if path in kept:
+            done: Future = Future()
+            done.set_result(kept[path])
+            return done
+        return pool.submit(load_house, path, every, None, observed)
+
+    fut = fetch(nxt())
     while True:
         house = fut.result()
-        fut = pool.submit(load_house, nxt(), every, None, observed)
+        if house.path not in kept and kept_bytes + _house_bytes(house) <= cache_bytes:
+            kept[house.path] = house
+            kept_bytes += _house_bytes(house)
+        fut = fetch(nxt())
         if pose_noise != "none":
             house.with_pose_noise(pose_noise, int(rng.integers(1 << 31)))
         yield house
+
+
+def _house_bytes(house: HouseData) -> int:
+    return sum(a.nbytes for a in (house.rgb, house.depth_mm, house.labels, house.c2w)) + sum(
+        o.nbytes for o in house.observed
+    )
 
 
 def _autocast() -> torch.autocast:

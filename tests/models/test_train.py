@@ -222,3 +222,32 @@ def test_a_resumed_head_that_gained_input_channels_answers_as_before(tmp_path) -
     _Stage("qa", tmp_path, 1.0, said.append).maybe_save({"head": new}, force=True)
     with pytest.raises(RuntimeError, match="saved"):
         _Stage("qa", tmp_path, 1.0, said.append).resume({"head": LingUNet(cfg)})
+
+
+def test_the_house_stream_keeps_what_fits_and_loads_the_rest_again(tmp_path) -> None:
+    """test that `_houses` gives every tour once a pass, keeps loaded houses for later passes
+    while they fit in its byte budget (the same arrays come back, not decoded again), loads
+    them afresh with no budget, and draws new noisy poses for a kept house each pass."""
+    from models.train import _house_bytes, _houses
+    from sim.house import HouseConfig
+    from sim.world import WorldConfig, write_tour
+
+    small = WorldConfig(width=80, height=60, house=HouseConfig(max_rooms=3, max_area_m2=50.0))
+    for seed in (1, 2):
+        write_tour(seed, tmp_path / f"t{seed}.mcap", "train", small, max_frames=6)
+    stream = _houses(tmp_path, np.random.default_rng(0), 2, False)
+    first = [next(stream) for _ in range(2)]
+    assert sorted(h.path.name for h in first) == ["t1.mcap", "t2.mcap"]
+    assert len(first[0]) == 3 and _house_bytes(first[0]) > first[0].rgb.nbytes
+    later = [next(stream) for _ in range(4)]
+    assert all(any(h is f for f in first) for h in later)
+    fresh = _houses(tmp_path, np.random.default_rng(0), 2, False, cache_bytes=0)
+    seen = [next(fresh) for _ in range(4)]
+    assert len({id(h.rgb) for h in seen}) == 4
+    assert all(np.array_equal(a.rgb, b.rgb) for a, b in zip(seen[:2], first, strict=True))
+    noisy = _houses(tmp_path, np.random.default_rng(0), 2, False, pose_noise="independent:1")
+    poses: dict[str, list[np.ndarray]] = {}
+    for _ in range(4):
+        h = next(noisy)
+        poses.setdefault(h.path.name, []).append(h.c2w_model.copy())
+    assert all(len(v) == 2 and not np.allclose(v[0], v[1]) for v in poses.values())
