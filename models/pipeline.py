@@ -92,8 +92,9 @@ def native_bf16() -> bool:
 
 
 def _cpu_flags(path: str = "/proc/cpuinfo") -> frozenset[str] | None:
-    """The first CPU's feature flags as the Linux kernel lists them; None where there is no
-    such file (not Linux) or it lists none (some ARM kernels name them "Features")."""
+    """The first CPU's feature flags as the Linux kernel lists them (x86 kernels on a "flags"
+    line, ARM ones on a "Features" line); None where there is no such file (not Linux) or no
+    such line."""
     try:
         with open(path, encoding="utf-8", errors="replace") as f:
             for line in f:

@@ -189,9 +189,10 @@ def _houses(
     """Endless shuffled stream of loaded houses, the next one loading in a thread; the folder is
     listed again after each pass, so tours written meanwhile join in. Houses are kept in memory
     while they fit in ``cache_bytes`` (the arrays' sizes), so that later passes do not decode
-    the tours again (a 500-frame house took ~10 s of the 2 cores' time, a third of what its 30
-    encoder steps took on a 2-core Xeon). ``pose_noise``: the models see noisy poses (a new
-    draw each time a house comes round)."""
+    the tours again beside the training, on its cores (the encoder stage's 500-frame houses:
+    219 MiB and 6-7 s to load each on a 2-core Xeon, against ~35 s for its 30 steps there; all
+    12 fit). ``pose_noise``: the models see noisy poses (a new draw each time a house comes
+    round)."""
     pool = ThreadPoolExecutor(1)
     order: list[Path] = []
     kept: dict[Path, HouseData] = {}
@@ -213,9 +214,10 @@ def _houses(
     fut = fetch(nxt())
     while True:
         house = fut.result()
-        if house.path not in kept and kept_bytes + _house_bytes(house) <= cache_bytes:
+        size = _house_bytes(house)
+        if house.path not in kept and kept_bytes + size <= cache_bytes:
             kept[house.path] = house
-            kept_bytes += _house_bytes(house)
+            kept_bytes += size
         fut = fetch(nxt())
         if pose_noise != "none":
             house.with_pose_noise(pose_noise, int(rng.integers(1 << 31)))
