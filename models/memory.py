@@ -106,6 +106,14 @@ class SceneMemory:
                 self.observed.shape[0], dtype=torch.int32, device=self.observed.device
             )
 
+    def copy(self) -> SceneMemory:
+        """An independent copy of the state (features, observed cells, time bins and the
+        height gate's tops); the derived ``cache`` starts empty."""
+        t = self.temporal
+        return SceneMemory(self.geom, self.features.clone(), self.observed.clone(),
+                           TemporalState(t.bits.clone(), t.shift, t.n_frames),
+                           self.top_mm.clone())  # fmt: skip
+
     @property
     def n_frames(self) -> int:
         return self.temporal.n_frames

@@ -19,7 +19,6 @@ import torch
 from models.encoder import EncoderConfig
 from models.memory import MemoryConfig, SceneMemory
 from models.pipeline import PIPELINE_FILE, Frames, Pipeline
-from models.temporal import TemporalState
 from service.settings import ModelPreset, Settings
 from storage.conventions import MapGeometry
 from storage.tourfile import TourFrame
@@ -85,16 +84,12 @@ class MemoryEngine:
 
     @staticmethod
     def clone(state: SceneMemory) -> SceneMemory:
-        t = state.temporal
-        return SceneMemory(
-            state.geom, state.features.clone(), state.observed.clone(),
-            TemporalState(t.bits.clone(), t.shift, t.n_frames),
-        )  # fmt: skip
+        return state.copy()  # with the height gate's tops (a part once started with none)
 
     @staticmethod
     def nbytes(state: SceneMemory) -> int:
-        return sum(x.numel() * x.element_size()
-                   for x in (state.features, state.observed, state.temporal.bits))  # fmt: skip
+        parts = (state.features, state.observed, state.temporal.bits, state.top_mm)
+        return sum(x.numel() * x.element_size() for x in parts)
 
     def save(self, state: SceneMemory, path: Path) -> None:
         state.save(path, quant=self.pipeline.cfg.memory_quant)

@@ -186,6 +186,30 @@ def test_the_gated_memory_of_a_whole_tour_equals_frame_by_frame_and_survives_a_r
     assert torch.equal(steps.features, back.features) and torch.equal(steps.top_mm, back.top_mm)
 
 
+def test_a_copied_memory_goes_on_as_the_original_with_the_gates_heights() -> None:
+    """test that a memory copied mid-tour (as the service's ingest does before each part:
+    `MemoryEngine.clone`) keeps the height gate's tops, so the rest of the tour gives what one
+    pass gives, and that the copy shares no tensor with the original."""
+    from service.engine import MemoryEngine
+
+    pipe = tiny_pipeline()
+    pipe.cfg = dataclasses.replace(pipe.cfg, height_gate_m=0.05)
+    fr = random_frames(6, seed=5)
+    one = pipe.update_memory(pipe.new_state(), fr)
+    half = pipe.update_memory(pipe.new_state(), fr.slice(0, 3))
+    for copy in (half.copy, lambda: MemoryEngine.clone(half)):
+        rest = copy()
+        assert (
+            torch.equal(rest.top_mm, half.top_mm)
+            and rest.top_mm.data_ptr() != half.top_mm.data_ptr()
+        )
+        pipe.update_memory(rest, fr.slice(3, 6))
+        assert torch.equal(rest.top_mm, one.top_mm) and torch.equal(rest.observed, one.observed)
+        assert torch.allclose(rest.features, one.features, atol=1e-5)
+        assert torch.equal(rest.temporal.bits, one.temporal.bits)
+    assert half.n_frames == 3 and not torch.equal(half.top_mm, one.top_mm)
+
+
 def test_class_probs_are_zero_off_the_observed_cells_and_a_crop_gives_the_whole_maps() -> None:
     """test that the semantic input is a distribution on observed cells, zero elsewhere, and that
     a crop of the observed cells with a 4-cell margin gives the whole map's values."""
