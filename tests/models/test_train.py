@@ -17,6 +17,18 @@ def test_class_weights_keep_void_at_one_and_bound_rare_classes():
     assert w[5] == 4.0  # absent classes get the bound
 
 
+def _tiny_data(tmp_path, train_frames: int, val_frames: int) -> None:
+    """tmp_path/data with one tiny train tour and one tiny val tour (160x120, 3 rooms)."""
+    from sim.house import HouseConfig
+    from sim.world import WorldConfig, write_tour
+
+    small = WorldConfig(width=160, height=120, house=HouseConfig(max_rooms=3, max_area_m2=50.0))
+    (tmp_path / "data" / "train").mkdir(parents=True)
+    (tmp_path / "data" / "val").mkdir()
+    write_tour(3, tmp_path / "data/train/t.mcap", "train", small, max_frames=train_frames)
+    write_tour(501, tmp_path / "data/val/v.mcap", "val", small, max_frames=val_frames)
+
+
 def test_recolouring_changes_only_the_chosen_categories_pixels_within_range() -> None:
     """test that the encoder's colour augmentation leaves (at probability 0) every pixel
     alone, gives (at probability 1) each class's pixels, void's too, a new colour in [0, 1],
@@ -53,14 +65,8 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     from models._evalmodels import load_models
     from models.pipeline import Pipeline
     from models.train import STAGES, train
-    from sim.house import HouseConfig
-    from sim.world import WorldConfig, write_tour
 
-    small = WorldConfig(width=160, height=120, house=HouseConfig(max_rooms=3, max_area_m2=50.0))
-    (tmp_path / "data" / "train").mkdir(parents=True)
-    (tmp_path / "data" / "val").mkdir()
-    write_tour(3, tmp_path / "data/train/t.mcap", "train", small, max_frames=60)
-    write_tour(501, tmp_path / "data/val/v.mcap", "val", small, max_frames=40)
+    _tiny_data(tmp_path, 60, 40)
     out = tmp_path / "w"
     said: list[str] = []
     minutes = dict.fromkeys(STAGES, 0.01)
@@ -125,14 +131,8 @@ def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
     from models.encoder import RGBDEncoder
     from models.train import _short_tours, _window_inputs, train
     from service.cli import main
-    from sim.house import HouseConfig
-    from sim.world import WorldConfig, write_tour
 
-    small = WorldConfig(width=160, height=120, house=HouseConfig(max_rooms=3, max_area_m2=50.0))
-    (tmp_path / "data" / "train").mkdir(parents=True)
-    (tmp_path / "data" / "val").mkdir()
-    write_tour(3, tmp_path / "data/train/t.mcap", "train", small, max_frames=30)
-    write_tour(501, tmp_path / "data/val/v.mcap", "val", small, max_frames=20)
+    _tiny_data(tmp_path, 30, 20)
     out = tmp_path / "w"
     record = train(tmp_path / "data", out, ["encoder"], {"encoder": 0.01}, [].append,
                    encoder_height=True)  # fmt: skip
