@@ -4,11 +4,12 @@ receiving it and publishing the memory that holds it, with the service's own com
     python3 docs/experiments/part_costs.py TOUR.mcap [PART_FRAMES ...]
 
 ``TOUR.mcap`` is written first if missing (test house 3, 400 frames, as `emqa bench` renders).
-For each part size, the tour is cut into parts, each stored through `ServiceContext.append_part` (the
-validating scan and the durable store, as ``POST /tours/{id}/frames`` does after receiving the
-body), and then ingested by the service's `MemoryManager` on one worker with the shipped
-weights. Prints per part: the scan and store, and in the ingest the memory's copy, the frames'
-decode, each `update_memory` batch, the save and the progress record. Nothing runs beside it.
+For each part size, the tour is cut into parts, each stored through
+`ServiceContext.append_part` (the validating scan and the durable store, as
+``POST /tours/{id}/frames`` does after receiving the body), and then ingested by the service's
+`MemoryManager` on one worker with the shipped weights. Prints per part: the scan and store,
+and in the ingest the memory's copy, the frames' decode, each `update_memory` batch, the save
+and the progress record. Nothing runs beside it.
 """
 
 import sys
