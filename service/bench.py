@@ -161,11 +161,8 @@ def ingest_reference(pipe: Pipeline, frames: list[TourFrame], decode_s: float) -
             "model_ms": round(1000 * t_model / len(frames), 2)}  # fmt: skip
 
 
-def ingest_http(
-    frames: list[TourFrame], weights_dir: Path | None, part_frames: int, work: Path
-) -> dict:
-    """Parts POSTed in order to `emqa serve` on localhost while it ingests; frames / (first
-    byte sent to the memory holding every frame)."""
+def write_parts(frames: list[TourFrame], part_frames: int, work: Path) -> list[Path]:
+    """The frames as MCAP parts of ``part_frames`` each, ``work/part0001.mcap`` on."""
     parts = []
     for k, lo in enumerate(range(0, len(frames), part_frames), start=1):
         path = work / f"part{k:04d}.mcap"
@@ -173,6 +170,15 @@ def ingest_http(
             for f in frames[lo : lo + part_frames]:
                 w.write_frame(f)
         parts.append(path)
+    return parts
+
+
+def ingest_http(
+    frames: list[TourFrame], weights_dir: Path | None, part_frames: int, work: Path
+) -> dict:
+    """Parts POSTed in order to `emqa serve` on localhost while it ingests; frames / (first
+    byte sent to the memory holding every frame)."""
+    parts = write_parts(frames, part_frames, work)
     args = ["--data-dir", str(work / "data")]
     if weights_dir is not None:
         args += ["--weights-dir", str(weights_dir)]

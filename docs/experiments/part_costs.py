@@ -18,10 +18,11 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from service.bench import write_parts
 from service.context import ServiceContext
 from service.settings import Settings
 from sim.world import WorldConfig, write_tour
-from storage.tourfile import TourWriter, read_frames
+from storage.tourfile import read_frames
 
 
 def _timed(costs: dict, key: str, fn):
@@ -54,13 +55,7 @@ def _timed_iter(costs: dict, key: str, fn):
 
 
 def run(frames: list, part_frames: int, work: Path) -> None:
-    paths = []
-    for k, lo in enumerate(range(0, len(frames), part_frames), start=1):
-        path = work / f"part{k:04d}.mcap"
-        with TourWriter(path) as w:
-            for f in frames[lo : lo + part_frames]:
-                w.write_frame(f)
-        paths.append(path)
+    paths = write_parts(frames, part_frames, work)
     settings = Settings(data_dir=work / "data", ingest_workers=1, ingest_nice=0)
     ctx = ServiceContext(settings)
     try:
