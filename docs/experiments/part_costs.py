@@ -9,7 +9,7 @@ For each part size, the tour is cut into parts, each stored through
 ``POST /tours/{id}/frames`` does after receiving the body), and then ingested by the service's
 `MemoryManager` on one worker with the shipped weights. Prints per part: the scan and store,
 and in the ingest the memory's copy, the frames' decode, each `update_memory` batch, the save
-and the progress record. Nothing runs beside it.
+and the progress record. Run it with nothing else on the CPU.
 """
 
 import sys
@@ -61,23 +61,22 @@ def run(frames: list, part_frames: int, work: Path) -> None:
     try:
         costs: dict[str, list[float]] = defaultdict(list)
         mm, eng, store = ctx.memories, ctx.engine, ctx.store
-        store_sched, mm.schedule = mm.schedule, lambda tour_id: None  # ingest after the uploads
-        tid = ctx.store.create("bench").id
+        schedule, mm.schedule = mm.schedule, lambda tour_id: None  # ingest after the uploads
+        tid = store.create("bench").id
         for k, path in enumerate(paths, start=1):
             tmp = store.incoming_path(tid)
             tmp.write_bytes(path.read_bytes())
             t0 = time.perf_counter()
             ctx.append_part(tid, k, tmp)
             costs["upload: scan + store"].append(time.perf_counter() - t0)
-        mm.schedule = store_sched
+        mm.schedule = schedule
         eng.clone = _timed(costs, "copy", eng.clone)
         eng.pipeline.update_memory = _timed(costs, "update_memory", eng.pipeline.update_memory)
         store.iter_part_frames = _timed_iter(costs, "decode", store.iter_part_frames)
         mm.memories.save = _timed(costs, "save", mm.memories.save)
         store.set_memory_progress = _timed(costs, "progress", store.set_memory_progress)
         t0 = time.perf_counter()
-        mm.schedule(tid)
-        time.sleep(0.2)
+        mm.schedule(tid)  # marks the tour running before it returns
         mm.wait_idle(tid, 3600)
         total = time.perf_counter() - t0
         n_parts = len(paths)
