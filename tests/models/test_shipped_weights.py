@@ -7,12 +7,13 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights: Ours+temporal 0.278, SMNetDecoder
-# 0.235 over 22 questions (docs/models.md); the bounds leave a margin below that (without the
-# instance timing Ours+temporal measured 0.239; the weights before them 0.181 and 0.235, before
-# the decoder prior; 0.195 and 0.220 before the height gate; before the memory decoder's phase
-# 0.189 and 0.164; the first ones 0.053, 0.043)
-MIN_TOPDOWN_IOU = {"Ours+temporal": 0.24, "SMNetDecoder": 0.19}
+# measured with these very settings for the shipped weights (session 13's): Ours+temporal 0.239,
+# SMNetDecoder 0.209 over 22 questions (docs/models.md); the bounds leave a margin below that
+# (session 7's weights: 0.278 and 0.235 on this house, though worse over Table 1's 97
+# questions; without the instance timing Ours+temporal 0.239; before the decoder prior 0.181
+# and 0.235; 0.195 and 0.220 before the height gate; before the memory decoder's phase 0.189 and
+# 0.164; the first ones 0.053, 0.043)
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.20, "SMNetDecoder": 0.17}
 
 pytestmark = pytest.mark.skipif(
     not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"
