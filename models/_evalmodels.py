@@ -54,7 +54,10 @@ HEAD_FILES = {  # method -> (folder under the weights dir, head checkpoint)
     },
 }
 QUESTION_FILE = CHECKPOINT_FILES["question_encoder"]
-THRESHOLDS_FILE = "thresholds.json"  # method -> answer threshold calibrated on val
+# method -> answer threshold calibrated on val, and under "egocentric" method -> the threshold
+# of its egocentric answers (`models.evaluate.calibrate`)
+THRESHOLDS_FILE = "thresholds.json"
+EGOCENTRIC_KEY = "egocentric"
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,7 @@ class Models:
     heads: dict[Method, Any]
     skipped: dict[Method, str]
     thresholds: dict[Method, float] = field(default_factory=dict)  # calibrated (thresholds.json)
+    egocentric_thresholds: dict[Method, float] = field(default_factory=dict)  # the same, egocentric
 
 
 def _first_missing(paths: Iterable[Path]) -> str | None:
@@ -134,11 +138,12 @@ def load_models(
                     f"{enc.config.feat_dim}-d features expected"
                 )
             heads[method] = (net, q.eval())
-    thresholds = {}
+    thresholds, ego = {}, {}
     if (d / THRESHOLDS_FILE).is_file():
         raw = json.loads((d / THRESHOLDS_FILE).read_text())
+        ego = {Method(k): float(v) for k, v in raw.pop(EGOCENTRIC_KEY, {}).items()}
         thresholds = {Method(k): float(v) for k, v in raw.items()}
-    return Models(_ingest_pipeline(heads, enc, mem, cfg), heads, skipped, thresholds)
+    return Models(_ingest_pipeline(heads, enc, mem, cfg), heads, skipped, thresholds, ego)
 
 
 def _ingest_pipeline(

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 from models._evalmodels import (
     EGOBUFFER_MODES,
+    EGOCENTRIC_KEY,
     HEAD_FILES,
     THRESHOLDS_FILE,
     Method,
@@ -97,6 +98,9 @@ class EvalConfig:
     from (scoring and ground truth keep the exact poses)."""
 
     threshold: float | None = None  # None: each method's calibrated one (thresholds.json), or 0.5
+    # egocentric answers: the top-down probabilities at this threshold carried into the frames
+    # (None: ``threshold`` if given, else each method's calibrated egocentric one, else its own)
+    egocentric_threshold: float | None = None
     fast: bool = False  # Ours / Ours+temporal through the service's fast path (bf16, cached)
     ego_frames: int = 10
     ego_min_pixels: int = 50
@@ -221,27 +225,34 @@ def _reporting(
         yield frame
 
 
+@dataclass
+class _Ingested:
+    """One tour read once: its ground truth and questions, the shared memory built from its
+    frames, and what the baselines gathered on the way (`_ingest_tour`)."""
+
+    path: Path
+    label: str
+    gt: GroundTruth
+    texts: list[str]
+    answers: list[np.ndarray]
+    q_emb: dict[Method, torch.Tensor]
+    state: SceneMemory
+    semseg: EgoSemSegMap | None
+    stitched: dict[Method, torch.Tensor]
+    pixels: np.ndarray  # (T, Q) answer pixels per frame, for the egocentric frames
+    n_frames: int
+
+
 @torch.no_grad()
-def evaluate_tour(
+def _ingest_tour(
     path: str | Path,
     models: Models,
     methods: Sequence[Method],
-    config: EvalConfig | None = None,
-    timer: _Timer | None = None,
+    cfg: EvalConfig,
+    timer: _Timer,
     progress: Progress | None = None,
-    sweep: Sequence[float] | None = None,
-    prior_weights: Sequence[float] = (),
-    timing_weights: Sequence[float] = (),
-) -> dict:
-    """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions:
-    {method: [QuestionScores]}; with ``sweep``, {threshold: {method: [top-down IoU]}} instead
-    (one ingestion and one answer per question for every threshold), and with ``prior_weights``
-    also {(threshold, r): {method: [top-down IoU]}} for the methods whose heads have a decoder
-    prior, their blend's prior weight set to r times its own-logit weight (`set_prior_weight`),
-    and with ``timing_weights`` {(threshold, r, d): ...} for those of them with temporal
-    features (Ours+temporal), their ``instance_timing`` set to d, r also None (the blend as
-    loaded); everything set is restored after."""
-    cfg, timer = config or EvalConfig(), timer or _Timer()
+) -> _Ingested | None:
+    """Read one tour file and build every method's memory of it; None when it asks nothing."""
     pipe = models.ingest
     if pipe is None:
         raise ValueError("no encoder / memory weights: nothing can be evaluated")
@@ -249,7 +260,7 @@ def evaluate_tour(
     if gt is None or gt.observed_map is None:
         raise ValueError(f"{path} holds no ground truth (emqa.map and gt/observed_map)")
     if not gt.questions:
-        return {m: [] for m in methods}
+        return None
     texts = [q["question"] for q in gt.questions]
     answers = [np.asarray(q["answer_instances"], np.int64) for q in gt.questions]
     q_emb = {
@@ -295,53 +306,165 @@ def evaluate_tour(
             batch = []
     if batch:
         run_batch(batch)
-    stitched = stitcher.finish()
-    cfgs = {m: h.cfg for m, h in models.heads.items() if isinstance(h, Pipeline)}
-    if sweep is not None:  # top-down IoU per threshold, no egocentric scoring
-        observed = gt.observed_map.astype(bool)
-        truth = [np.isin(gt.instance_map, a) & observed for a in answers]
-        out: dict = {}
+    return _Ingested(Path(path), label, gt, texts, answers, q_emb, state, semseg,
+                     stitcher.finish(), np.stack(pixels), n_frames)  # fmt: skip
 
-        def score(run: Sequence[Method], key: Callable[[float], Any]) -> None:
-            got = _topdown_outputs(
-                models, run, state, gt, texts, q_emb, semseg, stitched, cfg, timer
-            )
-            for t in sweep:
-                out[key(t)] = {m: [mask_scores(p, g, observed).iou for p, g in
-                                   zip(_binarise(got[m], t, state, gt), truth, strict=True)]
-                               for m in run}  # fmt: skip
 
-        score(methods, lambda t: t)
-        blended = [m for m in methods if _has_prior(models.heads[m])]
-        timed = [m for m in blended if models.heads[m].cfg.use_temporal] if timing_weights else []
-        for r in [None, *prior_weights] if blended else ():
-            saved = {m: models.heads[m].lingunet.prior_mix.detach().clone() for m in blended}
-            for m in blended if r is not None else ():
-                set_prior_weight(models.heads[m].lingunet, r)
-            try:
-                if r is not None:
-                    score(blended, lambda t, r=r: (t, r))
-                for d in timing_weights if timed else ():
-                    for m in timed:
-                        set_timing_weight(models.heads[m], d)
-                    score(timed, lambda t, r=r, d=d: (t, r, d))
-            finally:
-                for m, mix in saved.items():
-                    models.heads[m].lingunet.prior_mix.data.copy_(mix)
-                for m in timed:
-                    models.heads[m].cfg = cfgs[m]
-        return out
-    got = _topdown_outputs(models, methods, state, gt, texts, q_emb, semseg, stitched, cfg, timer)
-    preds = {m: _binarise(o, None, state, gt) for m, o in got.items()}
+@torch.no_grad()
+def evaluate_tour(
+    path: str | Path,
+    models: Models,
+    methods: Sequence[Method],
+    config: EvalConfig | None = None,
+    timer: _Timer | None = None,
+    progress: Progress | None = None,
+    sweep: Sequence[float] | None = None,
+    prior_weights: Sequence[float] = (),
+    timing_weights: Sequence[float] = (),
+    egocentric_sweep: Sequence[float] | None = None,
+) -> dict:
+    """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions:
+    {method: [QuestionScores]}; with ``sweep``, {threshold: {method: [top-down IoU]}} instead
+    (`_sweep_topdown`), and with ``egocentric_sweep`` {threshold: {method: [egocentric IoU]}}
+    (`_sweep_egocentric`)."""
+    cfg, timer = config or EvalConfig(), timer or _Timer()
+    ing = _ingest_tour(path, models, methods, cfg, timer, progress)
+    if ing is None:
+        return {m: [] for m in methods}
+    if sweep is not None:
+        return _sweep_topdown(ing, models, methods, cfg, timer, sweep, prior_weights,
+                              timing_weights)  # fmt: skip
+    if egocentric_sweep is not None:
+        return _sweep_egocentric(ing, models, methods, cfg, timer, egocentric_sweep, progress)
+    return _score_tour(ing, models, methods, cfg, timer, progress)
+
+
+def _outputs(
+    ing: _Ingested, models: Models, methods: Sequence[Method], cfg: EvalConfig, timer: _Timer
+) -> dict[Method, _Output]:
+    return _topdown_outputs(models, methods, ing.state, ing.gt, ing.texts, ing.q_emb,
+                            ing.semseg, ing.stitched, cfg, timer)  # fmt: skip
+
+
+def _score_tour(
+    ing: _Ingested,
+    models: Models,
+    methods: Sequence[Method],
+    cfg: EvalConfig,
+    timer: _Timer,
+    progress: Progress | None = None,
+) -> dict[Method, list[QuestionScores]]:
+    """Top-down and egocentric scores, each view at the method's threshold for it."""
+    got = _outputs(ing, models, methods, cfg, timer)
+    preds = {m.value: _binarise(o, None, ing.state, ing.gt) for m, o in got.items()}
+    ego = {m: o.ego_threshold for m, o in got.items()
+           if o.ego_threshold is not None and o.ego_threshold != o.threshold}  # fmt: skip
+    for m, t in ego.items():  # scored under a name of its own, its egocentric scores kept
+        preds[f"{m.value} {EGO_SUFFIX}"] = _binarise(got[m], t, ing.state, ing.gt)
     scores = score_tour(
-        lambda: _reporting(read_frames(path), progress, f"{label} egocentric", n_frames),
-        gt,
-        {m.value: p for m, p in preds.items()},
-        np.stack(pixels),
+        lambda: _reporting(read_frames(ing.path), progress, f"{ing.label} egocentric",
+                           ing.n_frames),
+        ing.gt,
+        preds,
+        ing.pixels,
         EgoSampling(cfg.ego_frames, cfg.ego_min_pixels),
-        pipe.cfg.max_above_camera_m,
-    )
-    return {m: scores[m.value] for m in methods}
+        models.ingest.cfg.max_above_camera_m,
+    )  # fmt: skip
+    out = {}
+    for m in methods:
+        own = scores[m.value]
+        if m in ego:
+            other = scores[f"{m.value} {EGO_SUFFIX}"]
+            own = [dataclasses.replace(a, egocentric=b.egocentric)
+                   for a, b in zip(own, other, strict=True)]  # fmt: skip
+        out[m] = own
+    return out
+
+
+# the name a method's egocentric-threshold answers are scored under beside its own
+EGO_SUFFIX = "@egocentric"
+
+
+def _sweep_egocentric(
+    ing: _Ingested,
+    models: Models,
+    methods: Sequence[Method],
+    cfg: EvalConfig,
+    timer: _Timer,
+    thresholds: Sequence[float],
+    progress: Progress | None = None,
+) -> dict[float, dict[Method, list[float]]]:
+    """{threshold: {method: [egocentric IoU]}} over the questions that have egocentric frames
+    (one answer per question, one pass over the frames for every threshold); the methods
+    that answer with probabilities only (the learnt heads)."""
+    got = _outputs(ing, models, methods, cfg, timer)
+    run = [m for m in methods if not got[m].binary]
+    preds = {f"{m.value}@{t:g}": _binarise(got[m], t, ing.state, ing.gt)
+             for m in run for t in thresholds}  # fmt: skip
+    scores = score_tour(
+        lambda: _reporting(read_frames(ing.path), progress, f"{ing.label} egocentric",
+                           ing.n_frames),
+        ing.gt,
+        preds,
+        ing.pixels,
+        EgoSampling(cfg.ego_frames, cfg.ego_min_pixels),
+        models.ingest.cfg.max_above_camera_m,
+    )  # fmt: skip
+    return {t: {m: [s.egocentric.iou for s in scores[f"{m.value}@{t:g}"]
+                    if s.egocentric is not None] for m in run}
+            for t in thresholds}  # fmt: skip
+
+
+def _sweep_topdown(
+    ing: _Ingested,
+    models: Models,
+    methods: Sequence[Method],
+    cfg: EvalConfig,
+    timer: _Timer,
+    sweep: Sequence[float],
+    prior_weights: Sequence[float] = (),
+    timing_weights: Sequence[float] = (),
+) -> dict:
+    """{threshold: {method: [top-down IoU]}} (one ingestion and one answer per question for
+    every threshold), and with ``prior_weights`` also {(threshold, r): {method: [top-down
+    IoU]}} for the methods whose heads have a decoder prior, their blend's prior weight set to
+    r times its own-logit weight (`set_prior_weight`), and with ``timing_weights``
+    {(threshold, r, d): ...} for those of them with temporal features (Ours+temporal), their
+    ``instance_timing`` set to d, r also None (the blend as loaded); everything set is
+    restored after."""
+    gt, state = ing.gt, ing.state
+    cfgs = {m: h.cfg for m, h in models.heads.items() if isinstance(h, Pipeline)}
+    observed = gt.observed_map.astype(bool)
+    truth = [np.isin(gt.instance_map, a) & observed for a in ing.answers]
+    out: dict = {}
+
+    def score(run: Sequence[Method], key: Callable[[float], Any]) -> None:
+        got = _outputs(ing, models, run, cfg, timer)
+        for t in sweep:
+            out[key(t)] = {m: [mask_scores(p, g, observed).iou for p, g in
+                               zip(_binarise(got[m], t, state, gt), truth, strict=True)]
+                           for m in run}  # fmt: skip
+
+    score(methods, lambda t: t)
+    blended = [m for m in methods if _has_prior(models.heads[m])]
+    timed = [m for m in blended if models.heads[m].cfg.use_temporal] if timing_weights else []
+    for r in [None, *prior_weights] if blended else ():
+        saved = {m: models.heads[m].lingunet.prior_mix.detach().clone() for m in blended}
+        for m in blended if r is not None else ():
+            set_prior_weight(models.heads[m].lingunet, r)
+        try:
+            if r is not None:
+                score(blended, lambda t, r=r: (t, r))
+            for d in timing_weights if timed else ():
+                for m in timed:
+                    set_timing_weight(models.heads[m], d)
+                score(timed, lambda t, r=r, d=d: (t, r, d))
+        finally:
+            for m, mix in saved.items():
+                models.heads[m].lingunet.prior_mix.data.copy_(mix)
+            for m in timed:
+                models.heads[m].cfg = cfgs[m]
+    return out
 
 
 def _has_prior(head: Any) -> bool:
@@ -405,6 +528,7 @@ class _Output:
     binary: bool = False
     on_memory: bool = True
     threshold: float = 0.5  # the method's own (calibrated) threshold
+    ego_threshold: float | None = None  # its egocentric answers' (None: ``threshold``)
 
 
 def _topdown_outputs(
@@ -438,12 +562,15 @@ def _topdown_outputs(
     out: dict[Method, _Output] = {}
     for m in methods:
         thr = cfg.threshold if cfg.threshold is not None else models.thresholds.get(m, 0.5)
+        ego = (cfg.egocentric_threshold if cfg.egocentric_threshold is not None
+               else thr if cfg.threshold is not None
+               else models.egocentric_thresholds.get(m))  # fmt: skip
         with timer.time(m):
             head = models.heads[m]
             if m in (Method.OURS, Method.OURS_TEMPORAL) and cfg.fast:
                 probs = torch.cat([head.answer_many(state, texts[i : i + 8])
                                    for i in range(0, len(texts), 8)])  # fmt: skip
-                out[m] = _Output(probs, threshold=thr)
+                out[m] = _Output(probs, threshold=thr, ego_threshold=ego)
             elif m in (Method.OURS, Method.OURS_TEMPORAL):
                 prior = head.answer_priors(log_odds(), texts)  # None without a decoder prior
                 timing = head.timing_logits(state, texts, labels()) if head.uses_timing else None
@@ -456,11 +583,11 @@ def _topdown_outputs(
                     prior,
                     timing,
                 )
-                out[m] = _Output(probs, threshold=thr)
+                out[m] = _Output(probs, threshold=thr, ego_threshold=ego)
             elif m is Method.LANG_ONLY:
                 x = temporal(head[0].config.n_segments)  # (1, S, R, Cc)
                 probs = _answer_probs(head[0], x, q_emb[m], observed, cfg.question_batch)
-                out[m] = _Output(probs, threshold=thr)
+                out[m] = _Output(probs, threshold=thr, ego_threshold=ego)
             elif m is Method.SMNET_DECODER:  # `smnet_decoder_answer`, the decoder run once
                 ids = np.array([category_id(c) for c in cats])[:, None, None]  # (Q, 1, 1)
                 pred = to_grid(labels().numpy()[None] == ids, state.geom, gt.geom)
@@ -470,7 +597,7 @@ def _topdown_outputs(
                 pred = np.stack([semseg.answer(c).numpy() for c in cats])
                 out[m] = _Output(pred, binary=True, on_memory=False)
             else:
-                out[m] = _Output(stitched[m], on_memory=False, threshold=thr)
+                out[m] = _Output(stitched[m], on_memory=False, threshold=thr, ego_threshold=ego)
     return out
 
 
@@ -597,6 +724,7 @@ def evaluate(
         "pose_noise": (config or EvalConfig()).pose_noise,
         "fast_path": (config or EvalConfig()).fast,
         "thresholds": {m.value: t for m, t in models.thresholds.items()},
+        "egocentric_thresholds": {m.value: t for m, t in models.egocentric_thresholds.items()},
         "shared_s": round(timer.seconds.get("shared", 0.0), 2),
         "wall_s": round(time.perf_counter() - t0, 2),
         "cpu_s": round(time.process_time() - c0, 2),
@@ -604,6 +732,7 @@ def evaluate(
     }
 
 
+@torch.no_grad()
 def calibrate(
     tours: Sequence[str | Path],
     weights: str | Path,
@@ -628,15 +757,21 @@ def calibrate(
     written into its checkpoint by `write_prior_weights`); one with temporal features too gets
     its instance timing's weight chosen with them, among ``timing_weights`` (``iou_timing``
     {r: {d: {threshold: IoU}}}; ``best_timing``, written to ``pipeline.json`` by
-    `write_timing_weight`)."""
+    `write_timing_weight`). Then, with those chosen, each method's threshold for its
+    egocentric answers, on the val frames' answer pixels (``iou_egocentric``, mean over the
+    questions with egocentric frames; ``best_egocentric``). Each tour is read and ingested
+    once."""
     models = load_models(weights)
     _channels_last(models)
     run = [Method(m) for m in methods if Method(m) in models.heads]
+    cfg, timer = EvalConfig(), _Timer()
+    ingested = [ing for path in tours
+                if (ing := _ingest_tour(path, models, run, cfg, timer, progress)) is not None
+                ]  # fmt: skip
     ious: dict[Any, dict[Method, list[float]]] = {}
-    for path in tours:
-        got = evaluate_tour(path, models, run, EvalConfig(), progress=progress, sweep=thresholds,
-                            prior_weights=prior_weights,
-                            timing_weights=timing_weights)  # fmt: skip
+    for ing in ingested:
+        got = _sweep_topdown(ing, models, run, cfg, timer, thresholds, prior_weights,
+                             timing_weights)  # fmt: skip
         for key, per in got.items():
             for m, v in per.items():
                 ious.setdefault(key, {}).setdefault(m, []).extend(v)
@@ -672,12 +807,31 @@ def calibrate(
                                              tie(rt[1])))  # fmt: skip
         best[m] = float(t_best)
         best_blend[m] = number(r_best)
-    n = len(ious[thresholds[0]][run[0]]) if run else 0
+    n = len(ious[thresholds[0]][run[0]]) if run and ious else 0
     out = {"tours": [str(t) for t in tours], "questions": n, "iou": table, "best": best}
     if blend:
         out |= {"iou_blend": blend, "best_blend": best_blend}
     if timing:
         out |= {"iou_timing": timing, "best_timing": best_timing}
+    # the egocentric thresholds, with the prior and timing weights just chosen
+    for m, r in best_blend.items():
+        if r != "trained":
+            set_prior_weight(models.heads[Method(m)].lingunet, float(r))
+    for m, d in best_timing.items():
+        set_timing_weight(models.heads[Method(m)], d)
+    ego: dict[Method, dict[float, list[float]]] = {}
+    for ing in ingested:
+        for t, per in _sweep_egocentric(ing, models, run, cfg, timer, thresholds,
+                                        progress).items():  # fmt: skip
+            for m, v in per.items():
+                ego.setdefault(m, {}).setdefault(t, []).extend(v)
+    ego_table = {m.value: {f"{t:g}": round(float(np.mean(v)), 4) if v else 0.0
+                           for t, v in by_t.items()} for m, by_t in ego.items()}  # fmt: skip
+    out["iou_egocentric"] = ego_table
+    out["best_egocentric"] = {m: float(max(v, key=lambda k: (v[k], tie(k))))
+                              for m, v in ego_table.items()}  # fmt: skip
+    out["questions_egocentric"] = (len(next(iter(ego[run[0]].values())))
+                                   if run and run[0] in ego else 0)  # fmt: skip
     return out
 
 
@@ -706,16 +860,27 @@ def write_timing_weight(weights: str | Path, best_timing: dict[str, float]) -> N
     path.write_text(json.dumps(cfg, indent=1))
 
 
-def write_thresholds(weights: str | Path, best: dict[str, float]) -> None:
-    """Store calibrated thresholds with the weights (`load_models` and `Pipeline` read them)."""
+def write_thresholds(
+    weights: str | Path, best: dict[str, float], egocentric: dict[str, float] | None = None
+) -> None:
+    """Store calibrated thresholds with the weights (`load_models` and `Pipeline` read them):
+    ``best`` the top-down ones, ``egocentric`` those of the egocentric answers (`calibrate`'s
+    ``best_egocentric``), Ours+temporal's also in ``pipeline.json``, where the service reads
+    them."""
     d = Path(weights)
     path = d / THRESHOLDS_FILE
     old = json.loads(path.read_text()) if path.exists() else {}
-    path.write_text(json.dumps({**old, **best}, indent=1) + "\n")
-    if "Ours+temporal" in best and (d / "pipeline.json").is_file():
-        cfg = json.loads((d / "pipeline.json").read_text())
-        cfg["answer_threshold"] = best["Ours+temporal"]
-        (d / "pipeline.json").write_text(json.dumps(cfg, indent=1))
+    new = {**old, **best}
+    if egocentric:
+        new[EGOCENTRIC_KEY] = {**old.get(EGOCENTRIC_KEY, {}), **egocentric}
+    path.write_text(json.dumps(new, indent=1) + "\n")
+    if (d / PIPELINE_FILE).is_file():
+        cfg = json.loads((d / PIPELINE_FILE).read_text())
+        if "Ours+temporal" in best:
+            cfg["answer_threshold"] = best["Ours+temporal"]
+        if egocentric and "Ours+temporal" in egocentric:
+            cfg["egocentric_threshold"] = egocentric["Ours+temporal"]
+        (d / PIPELINE_FILE).write_text(json.dumps(cfg, indent=1))
 
 
 def _cell(d: dict[str, Any], key: str) -> str:

@@ -135,6 +135,14 @@ class PipelineConfig:
     # weight of `models.instances.timing_penalty` in a first / last answer's logit (0: off);
     # read only with the temporal features (Ours+temporal), picked by `emqa calibrate`
     instance_timing: float = 0.0
+    # the threshold of egocentric answers (the top-down probabilities at it carried into the
+    # frames); None: ``answer_threshold``. Picked by `emqa calibrate` on val egocentric answers
+    egocentric_threshold: float | None = None
+
+    @property
+    def egocentric_answer_threshold(self) -> float:
+        t = self.egocentric_threshold
+        return self.answer_threshold if t is None else t
 
     def head_channels(self, mem_dim: int, num_classes: int) -> int:
         """The LingUNet's input channels: memory [+ temporal] [+ classes]."""

@@ -146,7 +146,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         result = calibrate(tours, weights, progress=progress)
     print(json.dumps(result, indent=1))
     if args.write:
-        write_thresholds(weights, result["best"])
+        write_thresholds(weights, result["best"], result.get("best_egocentric"))
         write_prior_weights(weights, result.get("best_blend", {}))
         write_timing_weight(weights, result.get("best_timing", {}))
         sys.stderr.write(f"wrote the thresholds (decoder-prior and timing weights) to {weights}\n")
@@ -199,6 +199,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from models.evaluate import EvalConfig, evaluate, format_table, tour_files
     from models.pose_noise import PoseNoise
 
+    for flag, t in (("--threshold", args.threshold),
+                    ("--egocentric-threshold", args.egocentric_threshold)):  # fmt: skip
+        if t is not None and not 0.0 < t < 1.0:
+            sys.stderr.write(f"emqa: error: {flag} is a probability in (0, 1), not {t}\n")
+            return 2
     weights = Path(args.weights) if args.weights else Path(__file__).parents[1] / "weights"
     progress = _Progresses()
     with tempfile.TemporaryDirectory(prefix="emqa-eval-") as tmp:
@@ -208,7 +213,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         result = evaluate(tours, None if args.random_init else weights,
                           random_init=args.random_init, methods=args.methods,
                           config=EvalConfig(pose_noise=str(PoseNoise.parse(args.pose_noise)),
-                                            fast=args.fast, threshold=args.threshold),
+                                            fast=args.fast, threshold=args.threshold,
+                                            egocentric_threshold=args.egocentric_threshold),
                           progress=progress)  # fmt: skip
     result["args"] = {k: v for k, v in vars(args).items() if k != "func"}
     print(format_table(result))
@@ -248,6 +254,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         weights_dir=Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR,
         random_init_preset=ModelPreset(args.random_init_preset),
         answer_threshold=args.answer_threshold,
+        egocentric_threshold=args.egocentric_threshold,
         max_part_bytes=args.max_part_mb << 20,
         keys_file=Path(args.keys_file) if args.keys_file else None,
         header_timeout_s=args.header_timeout_s,
@@ -432,6 +439,13 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="answer probability at which a cell is in the mask (default: the weights')",
     )
+    serve.add_argument(
+        "--egocentric-threshold",
+        type=float,
+        default=None,
+        help="the same for the egocentric masks (default: --answer-threshold if given, else "
+        "the weights')",
+    )
     serve.add_argument("--max-part-mb", type=int, default=2048, help="largest MCAP part accepted")
     serve.add_argument(
         "--keys-file",
@@ -614,6 +628,13 @@ def _parser() -> argparse.ArgumentParser:
         help="answer threshold for every method (default: the calibrated ones)",
     )
     ev.add_argument(
+        "--egocentric-threshold",
+        type=float,
+        default=None,
+        help="the egocentric answers' threshold for every method (default: --threshold if "
+        "given, else the calibrated ones)",
+    )
+    ev.add_argument(
         "--pose-noise",
         default="none",
         help="none | independent:K | drift[:K]: noisy poses build the memory",
@@ -630,7 +651,9 @@ def _parser() -> argparse.ArgumentParser:
     ce.set_defaults(func=_cmd_ceilings)
 
     cal = sub.add_parser(
-        "calibrate", help="answer thresholds, decoder-prior and timing weights from val tours"
+        "calibrate",
+        help="answer thresholds (top-down and egocentric), decoder-prior and timing weights "
+        "from val tours",
     )
     cal.add_argument("--split", choices=("train", "val", "test"), default="val")
     cal.add_argument("--houses", type=int, default=2)

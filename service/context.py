@@ -66,8 +66,11 @@ class ServiceContext:
         )  # fmt: skip
         self.answers = AnswerQueue(self.engine)
         self._upload_locks: dict[tuple[str, int], asyncio.Lock] = {}
-        t = settings.answer_threshold
-        self.threshold = t if t is not None else self.engine.pipeline.cfg.answer_threshold
+        t, cfg = settings.answer_threshold, self.engine.pipeline.cfg
+        self.threshold = t if t is not None else cfg.answer_threshold
+        e = settings.egocentric_threshold
+        self.ego_threshold = e if e is not None else t if t is not None else (
+            cfg.egocentric_answer_threshold)  # fmt: skip
         self.keys = KeyRing(settings.keys_file)
         self.limiter = RateLimiter()
         self._pending_asks = 0
@@ -262,10 +265,11 @@ class ServiceContext:
         on at most ``max_mask_frames`` evenly spaced frames."""
         snap = self._ready_snapshot(tour_id)
         state, g = snap.state, snap.state.geom
-        answers = [
-            AnswerProducts(q, self.answers.answer(state, q) >= self.threshold)
-            for q in self.store.questions(tour_id)
-        ]
+        asked = self.store.questions(tour_id)
+        probs = [self.answers.answer(state, q) for q in asked]
+        answers = [AnswerProducts(q, p >= self.threshold)
+                   for q, p in zip(asked, probs, strict=True)]  # fmt: skip
+        ego_masks = [p >= self.ego_threshold for p in probs]
         every = max(1, math.ceil(snap.frames / max_mask_frames))
         if answers:
             for p in self.store.parts(tour_id):
@@ -276,8 +280,8 @@ class ServiceContext:
                         break
                     if f.index % every:
                         continue
-                    for a in answers:
-                        m = self.engine.egocentric(a.topdown, f, g)
+                    for a, e in zip(answers, ego_masks, strict=True):
+                        m = self.engine.egocentric(e, f, g)
                         if m.any():
                             a.frames.append((f.stamp_ns, m))
         stamps = self.store.frame_stamps(tour_id, list(range(snap.frames)))
@@ -339,7 +343,7 @@ class ServiceContext:
             wanted = (
                 req.frames if req.frames is not None else self._default_frames(parsed.type, seen)
             )
-            ego = self._egocentric(tour_id, mask, geom, wanted)
+            ego = self._egocentric(tour_id, probs >= self.ego_threshold, geom, wanted)
         return AskResponse(
             question=req.question,
             parsed=Parsed(type=parsed.type, category=parsed.category),
@@ -350,6 +354,7 @@ class ServiceContext:
             ),
             instances=instances,
             egocentric=ego,
+            egocentric_threshold=None if ego is None else self.ego_threshold,
             model=self.engine.version,
             elapsed_ms=round((time.perf_counter() - t0) * 1000.0, 2),
         )  # fmt: skip

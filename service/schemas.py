@@ -163,6 +163,8 @@ class AskResponse(_Strict):
     topdown: TopdownMask
     instances: list[Instance]
     egocentric: list[EgocentricMask] | None
+    # the answer probability at which a cell's pixels are in the egocentric masks
+    egocentric_threshold: float | None = None
     model: str
     elapsed_ms: float
 

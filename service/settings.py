@@ -43,6 +43,9 @@ class Settings(BaseModel):
     switch_interval_ms: float = Field(default=0.5, gt=0, le=100)
     # None: the threshold calibrated with the weights (pipeline.json answer_threshold)
     answer_threshold: float | None = Field(default=None, gt=0, lt=1)
+    # the egocentric masks' threshold; None: answer_threshold if given, else the one calibrated
+    # with the weights (pipeline.json egocentric_threshold, else answer_threshold)
+    egocentric_threshold: float | None = Field(default=None, gt=0, lt=1)
     min_instance_cells: int = Field(default=100, ge=1)  # 0.04 m² at 2 cm: no specks
     max_instances: int = Field(default=32, ge=1)
     max_egocentric_frames: int = Field(default=4, ge=1)

@@ -311,6 +311,44 @@ def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(tiny_to
     assert Pipeline.from_dir(tmp_path / "w").uses_timing
 
 
+def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(tiny_tour,
+                                                                       tmp_path) -> None:
+    """test that calibrate scores egocentric answers at each threshold and picks the best,
+    that write_thresholds stores it where load_models and the pipeline read it, and that
+    evaluate then scores egocentric answers at it and top-down ones at their own threshold
+    (an explicit --threshold, or --egocentric-threshold, overriding it)."""
+    from models._evalmodels import load_models
+    from models.evaluate import EvalConfig, calibrate, write_thresholds
+    from models.pipeline import Pipeline
+
+    tiny_pipeline().save_dir(tmp_path)  # Ours+temporal only, no decoder prior
+    r = calibrate([tiny_tour], tmp_path, thresholds=(0.0001, 0.5, 0.9999),
+                  methods=("Ours+temporal",))  # fmt: skip
+    ego = r["iou_egocentric"]["Ours+temporal"]
+    assert set(ego) == {"0.0001", "0.5", "0.9999"} and r["questions_egocentric"] > 0
+    assert all(0.0 <= v <= 1.0 for v in ego.values())
+    assert ego["0.9999"] == 0.0 < ego["0.0001"]  # nothing answered, then every observed cell
+    best = r["best_egocentric"]["Ours+temporal"]
+    assert ego[f"{best:g}"] == max(ego.values())
+    write_thresholds(tmp_path, {"Ours+temporal": 0.0001}, {"Ours+temporal": 0.9999})
+    saved = json.loads((tmp_path / "thresholds.json").read_text())
+    assert saved == {"Ours+temporal": 0.0001, "egocentric": {"Ours+temporal": 0.9999}}
+    assert load_models(tmp_path).egocentric_thresholds == {Method.OURS_TEMPORAL: 0.9999}
+    assert Pipeline.from_dir(tmp_path).cfg.egocentric_answer_threshold == 0.9999
+
+    def scores(config: EvalConfig | None = None) -> dict:
+        return evaluate([tiny_tour], tmp_path, methods=["Ours+temporal"],
+                        config=config)["methods"]["Ours+temporal"]  # fmt: skip
+
+    own, both_low = scores(), scores(EvalConfig(threshold=0.0001))
+    assert own["topdown"] == both_low["topdown"]
+    assert own["egocentric"]["iou"] == 0.0 < both_low["egocentric"]["iou"]
+    assert scores(EvalConfig(egocentric_threshold=0.0001))["egocentric"] == both_low["egocentric"]
+    from service.cli import main
+
+    assert main(["eval", "--houses", "1", "--egocentric-threshold", "1.5"]) == 2  # a sentence
+
+
 def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny_tour) -> None:
     """test that `emqa ceilings` scores the ground-truth map's category cells as computed here,
     and that its latest-frame projection of the true pixel classes equals EgoSemSegMap fed

@@ -92,6 +92,24 @@ def test_egocentric_answers_in_requested_frames(client, tour):
     ans = _ask(client, tour_id, question="where is my sofa?", output="egocentric", frames=[15, 0])
     assert [e["frame"]["index"] for e in ans["egocentric"]] == [15, 0]
     assert all(_png(e["png_base64"]).any() for e in ans["egocentric"])
+    assert ans["egocentric_threshold"] == 1e-4  # the answer threshold, without one of its own
+
+
+def test_egocentric_masks_use_their_own_threshold(tmp_path, tour):
+    """test that --egocentric-threshold thresholds the egocentric masks only: the top-down
+    answer keeps the answer threshold's cells while the masks drawn from the same answer at
+    a threshold no cell reaches are empty, and the response names both thresholds."""
+    settings = make_settings(tmp_path / "data", egocentric_threshold=0.9999)
+    with TestClient(create_app(settings)) as c:
+        tour_id = create_with_parts(c, tour.parts[:1])
+        wait_ready(c, tour_id)
+        body = {"question": "where is my sofa?", "output": "egocentric", "frames": [15, 0]}
+        ans = _ask(c, tour_id, **body)
+        assert _png(ans["topdown"]["png_base64"]).any() and ans["topdown"]["threshold"] == 1e-4
+        assert ans["egocentric_threshold"] == 0.9999
+        assert [e["frame"]["index"] for e in ans["egocentric"]] == [15, 0]
+        assert not any(_png(e["png_base64"]).any() for e in ans["egocentric"])
+        assert _ask(c, tour_id, question="where is my sofa?")["egocentric_threshold"] is None
 
 
 def test_answers_change_as_the_memory_grows(client, tour):
