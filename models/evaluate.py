@@ -346,6 +346,23 @@ def _outputs(
                             ing.semseg, ing.stitched, cfg, timer)  # fmt: skip
 
 
+def _score_masks(
+    ing: _Ingested,
+    models: Models,
+    cfg: EvalConfig,
+    preds: dict[str, np.ndarray],
+    progress: Progress | None = None,
+) -> dict[str, list[QuestionScores]]:
+    """`score_tour` on the tour's ground truth, answer pixels and frames (read once more)."""
+
+    def frames() -> Iterator[TourFrame]:
+        return _reporting(read_frames(ing.path), progress, f"{ing.label} egocentric", ing.n_frames)
+
+    sampling = EgoSampling(cfg.ego_frames, cfg.ego_min_pixels)
+    return score_tour(frames, ing.gt, preds, ing.pixels, sampling,
+                      models.ingest.cfg.max_above_camera_m)  # fmt: skip
+
+
 def _score_tour(
     ing: _Ingested,
     models: Models,
@@ -361,15 +378,7 @@ def _score_tour(
            if o.ego_threshold is not None and o.ego_threshold != o.threshold}  # fmt: skip
     for m, t in ego.items():  # scored under a name of its own, its egocentric scores kept
         preds[f"{m.value} {EGO_SUFFIX}"] = _binarise(got[m], t, ing.state, ing.gt)
-    scores = score_tour(
-        lambda: _reporting(read_frames(ing.path), progress, f"{ing.label} egocentric",
-                           ing.n_frames),
-        ing.gt,
-        preds,
-        ing.pixels,
-        EgoSampling(cfg.ego_frames, cfg.ego_min_pixels),
-        models.ingest.cfg.max_above_camera_m,
-    )  # fmt: skip
+    scores = _score_masks(ing, models, cfg, preds, progress)
     out = {}
     for m in methods:
         own = scores[m.value]
@@ -401,15 +410,7 @@ def _sweep_egocentric(
     run = [m for m in methods if not got[m].binary]
     preds = {f"{m.value}@{t:g}": _binarise(got[m], t, ing.state, ing.gt)
              for m in run for t in thresholds}  # fmt: skip
-    scores = score_tour(
-        lambda: _reporting(read_frames(ing.path), progress, f"{ing.label} egocentric",
-                           ing.n_frames),
-        ing.gt,
-        preds,
-        ing.pixels,
-        EgoSampling(cfg.ego_frames, cfg.ego_min_pixels),
-        models.ingest.cfg.max_above_camera_m,
-    )  # fmt: skip
+    scores = _score_masks(ing, models, cfg, preds, progress)
     return {t: {m: [s.egocentric.iou for s in scores[f"{m.value}@{t:g}"]
                     if s.egocentric is not None] for m in run}
             for t in thresholds}  # fmt: skip
