@@ -321,12 +321,10 @@ def evaluate_tour(
     sweep: Sequence[float] | None = None,
     prior_weights: Sequence[float] = (),
     timing_weights: Sequence[float] = (),
-    egocentric_sweep: Sequence[float] | None = None,
 ) -> dict:
     """Every method in ``methods`` (all loaded in ``models``) on one tour file's questions:
     {method: [QuestionScores]}; with ``sweep``, {threshold: {method: [top-down IoU]}} instead
-    (`_sweep_topdown`), and with ``egocentric_sweep`` {threshold: {method: [egocentric IoU]}}
-    (`_sweep_egocentric`)."""
+    (`_sweep_topdown`)."""
     cfg, timer = config or EvalConfig(), timer or _Timer()
     ing = _ingest_tour(path, models, methods, cfg, timer, progress)
     if ing is None:
@@ -334,16 +332,7 @@ def evaluate_tour(
     if sweep is not None:
         return _sweep_topdown(ing, models, methods, cfg, timer, sweep, prior_weights,
                               timing_weights)  # fmt: skip
-    if egocentric_sweep is not None:
-        return _sweep_egocentric(ing, models, methods, cfg, timer, egocentric_sweep, progress)
     return _score_tour(ing, models, methods, cfg, timer, progress)
-
-
-def _outputs(
-    ing: _Ingested, models: Models, methods: Sequence[Method], cfg: EvalConfig, timer: _Timer
-) -> dict[Method, _Output]:
-    return _topdown_outputs(models, methods, ing.state, ing.gt, ing.texts, ing.q_emb,
-                            ing.semseg, ing.stitched, cfg, timer)  # fmt: skip
 
 
 def _score_masks(
@@ -363,6 +352,10 @@ def _score_masks(
                       models.ingest.cfg.max_above_camera_m)  # fmt: skip
 
 
+# the name a method's egocentric-threshold answers are scored under beside its own
+EGO_SUFFIX = "@egocentric"
+
+
 def _score_tour(
     ing: _Ingested,
     models: Models,
@@ -372,7 +365,7 @@ def _score_tour(
     progress: Progress | None = None,
 ) -> dict[Method, list[QuestionScores]]:
     """Top-down and egocentric scores, each view at the method's threshold for it."""
-    got = _outputs(ing, models, methods, cfg, timer)
+    got = _topdown_outputs(ing, models, methods, cfg, timer)
     preds = {m.value: _binarise(o, None, ing.state, ing.gt) for m, o in got.items()}
     ego = {m: o.ego_threshold for m, o in got.items()
            if o.ego_threshold is not None and o.ego_threshold != o.threshold}  # fmt: skip
@@ -390,10 +383,6 @@ def _score_tour(
     return out
 
 
-# the name a method's egocentric-threshold answers are scored under beside its own
-EGO_SUFFIX = "@egocentric"
-
-
 def _sweep_egocentric(
     ing: _Ingested,
     models: Models,
@@ -406,7 +395,7 @@ def _sweep_egocentric(
     """{threshold: {method: [egocentric IoU]}} over the questions that have egocentric frames
     (one answer per question, one pass over the frames for every threshold); the methods
     that answer with probabilities only (the learnt heads)."""
-    got = _outputs(ing, models, methods, cfg, timer)
+    got = _topdown_outputs(ing, models, methods, cfg, timer)
     run = [m for m in methods if not got[m].binary]
     preds = {f"{m.value}@{t:g}": _binarise(got[m], t, ing.state, ing.gt)
              for m in run for t in thresholds}  # fmt: skip
@@ -440,7 +429,7 @@ def _sweep_topdown(
     out: dict = {}
 
     def score(run: Sequence[Method], key: Callable[[float], Any]) -> None:
-        got = _outputs(ing, models, run, cfg, timer)
+        got = _topdown_outputs(ing, models, run, cfg, timer)
         for t in sweep:
             out[key(t)] = {m: [mask_scores(p, g, observed).iou for p, g in
                                zip(_binarise(got[m], t, state, gt), truth, strict=True)]
@@ -533,19 +522,12 @@ class _Output:
 
 
 def _topdown_outputs(
-    models: Models,
-    methods: Sequence[Method],
-    state: SceneMemory,
-    gt: GroundTruth,
-    texts: list[str],
-    q_emb: dict[Method, torch.Tensor],
-    semseg: EgoSemSegMap | None,
-    stitched: dict[Method, torch.Tensor],
-    cfg: EvalConfig,
-    timer: _Timer,
+    ing: _Ingested, models: Models, methods: Sequence[Method], cfg: EvalConfig, timer: _Timer
 ) -> dict[Method, _Output]:
     """Each method's top-down answers before thresholding (`_binarise` makes them masks)."""
     assert models.ingest is not None
+    state, gt, texts, q_emb = ing.state, ing.gt, ing.texts, ing.q_emb
+    semseg, stitched = ing.semseg, ing.stitched
     cats = [parse_question(t).category for t in texts]
     observed = state.observed_map()  # (R, Cc) on the memory's grid
     temporal = functools.cache(state.temporal_map)  # (1, S, R, Cc), slow: once per tour
