@@ -496,17 +496,19 @@ def _answer_probs(
     observed: torch.Tensor,
     batch: int,
     prior: torch.Tensor | None = None,
-    timing: torch.Tensor | None = None,
+    timing: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """`Pipeline.answer_many` on a ready input, ``batch`` questions a call: x (1, C, R, Cc),
-    q (Q, q_dim) [, the LingUNet's decoder priors (Q, R, Cc)] [, the instance timing's logits
-    (Q, R, Cc), `Pipeline.timing_logits`] -> (Q, R, Cc) probabilities, 0 on unobserved cells."""
+    q (Q, q_dim) [, the LingUNet's decoder priors (Q, R, Cc)] [, the instance timing: its
+    logits (Q, R, Cc) from the probabilities without it, `Pipeline.timing_logits`] -> (Q, R,
+    Cc) probabilities, 0 on unobserved cells."""
     part = (lambda i: (prior[i : i + batch],)) if prior is not None else (lambda i: ())
     logits = torch.cat([net.answer_batch(x, q[i : i + batch], *part(i))
                         for i in range(0, len(q), batch)])  # fmt: skip
+    obs = observed.to(logits.dtype)
     if timing is not None:
-        logits = logits + timing
-    return torch.sigmoid(logits) * observed.to(logits.dtype)
+        logits = logits + timing(torch.sigmoid(logits) * obs)
+    return torch.sigmoid(logits) * obs
 
 
 @dataclass
@@ -556,7 +558,8 @@ def _topdown_outputs(
                 out[m] = _Output(probs, threshold=thr, ego_threshold=ego)
             elif m in (Method.OURS, Method.OURS_TEMPORAL):
                 prior = head.answer_priors(log_odds(), texts)  # None without a decoder prior
-                timing = head.timing_logits(state, texts, labels()) if head.uses_timing else None
+                timing = (functools.partial(head.timing_logits, state, texts, labels(), None)
+                          if head.uses_timing else None)  # fmt: skip
                 probs = _answer_probs(
                     head.lingunet,
                     _map_input(head, state, temporal),

@@ -12,9 +12,14 @@ so that a fragmented object stays one), each instance's seen time bins are read 
 temporal bits (`models.temporal.TemporalState`) with the same 10% rule, and every instance seen
 before the latest one (after the earliest one, for "first") gets a penalty: how much earlier
 (later) it was seen, as a fraction of the tour, in [-1, 0]. Instances smaller than
-``min_cells`` are never chosen. The pipeline adds ``PipelineConfig.instance_timing`` times the
-penalty to the answer logit of Ours+temporal (Ours has no temporal features; `emqa calibrate`
-picks the weight with the threshold on val tours).
+``min_cells`` are never chosen, nor, given the head's answer probabilities, instances whose
+answer mass (the sum of their cells' probabilities: how much of them the head would answer) is
+under ``min_mass`` of the largest candidate's: a patch of another object decoded as the asked
+category, which the head itself doubts, is then not taken for the instance seen first or last
+(`PipelineConfig.instance_min_mass`, chosen on val tours with
+``docs/experiments/probe_instances.py`` and `emqa eval`). The pipeline adds
+``PipelineConfig.instance_timing`` times the penalty to the answer logit of Ours+temporal (Ours
+has no temporal features; `emqa calibrate` picks the weight with the threshold on val tours).
 """
 
 from __future__ import annotations
@@ -76,11 +81,15 @@ def timing_penalty(
     kind: QuestionType,
     min_cells: int = MIN_INSTANCE_CELLS,
     dilate: int = DILATE_CELLS,
+    probs: np.ndarray | None = None,
+    min_mass: float = 0.0,
 ) -> np.ndarray:
     """(H, W) float32 in [-1, 0]: for a first / last question, each cell of an instance of the
     category ``mask`` (`instance_times`) the fraction of the tour by which that instance was
-    seen before the latest (after the earliest) instance of at least ``min_cells`` cells; 0
-    elsewhere, on the chosen instance, and for a spatial question."""
+    seen before the latest (after the earliest) candidate: an instance of at least
+    ``min_cells`` cells whose answer mass in ``probs`` ((H, W) answer probabilities, without
+    the timing) is at least ``min_mass`` times the largest such instance's; 0 elsewhere, on
+    the chosen instance, and for a spatial question."""
     out = np.zeros(mask.shape, np.float32)
     if kind is QuestionType.SPATIAL or n_frames <= 0:
         return out
@@ -88,6 +97,13 @@ def timing_penalty(
     big = sizes >= min_cells
     if not big.any():
         return out
+    if probs is not None and min_mass > 0:
+        on = labels > 0
+        mass = np.bincount(labels[on] - 1, weights=probs[on].astype(np.float64),
+                           minlength=len(sizes))  # fmt: skip
+        top = mass[big].max()
+        if top > 0:
+            big &= mass >= min_mass * top
     # <= 0 for the candidates, 0 for the chosen one(s)
     lag = last - last[big].max() if kind is QuestionType.LAST else first[big].min() - first
     per = np.minimum(lag, 0).astype(np.float32) / n_frames  # (L,)

@@ -135,6 +135,9 @@ class PipelineConfig:
     # weight of `models.instances.timing_penalty` in a first / last answer's logit (0: off);
     # read only with the temporal features (Ours+temporal), picked by `emqa calibrate`
     instance_timing: float = 0.0
+    # an instance is a first / last candidate only with at least this fraction of the largest
+    # candidate's answer mass (`models.instances.timing_penalty`; 0: every instance big enough)
+    instance_min_mass: float = 0.0
     # the threshold of egocentric answers (the top-down probabilities at it carried into the
     # frames); None: ``answer_threshold``. Picked by `emqa calibrate` on val egocentric answers
     egocentric_threshold: float | None = None
@@ -395,11 +398,14 @@ class Pipeline:
         questions: list[str],
         labels: torch.Tensor,
         box: tuple[int, int, int, int] | None = None,
+        probs: torch.Tensor | None = None,
     ) -> torch.Tensor | None:
         """(Q, rows, cols) float32 ``instance_timing`` times each question's
         `timing_penalty` (0 for spatial questions) on the decoded map ``labels`` (rows, cols)
         (the memory decoder's argmax, 0 off the observed cells; ``box``: its rows and columns,
-        as `memory_input`); None when this pipeline does not use the instance timing."""
+        as `memory_input`), its candidates weighed by the answer probabilities ``probs``
+        (Q, rows, cols) without the timing (`PipelineConfig.instance_min_mass`); None when
+        this pipeline does not use the instance timing."""
         if not self.uses_timing:
             return None
         g, t = state.geom, state.temporal
@@ -411,7 +417,9 @@ class Pipeline:
         for i, (text, cat) in enumerate(zip(questions, cats, strict=True)):
             kind = parse_question(text).type
             if kind is not QuestionType.SPATIAL:  # spatial questions: no penalty
-                pen = timing_penalty(lab == cat, bits, t.shift, t.n_frames, kind)
+                p = None if probs is None else probs[i].float().cpu().numpy()
+                pen = timing_penalty(lab == cat, bits, t.shift, t.n_frames, kind, probs=p,
+                                     min_mass=self.cfg.instance_min_mass)  # fmt: skip
                 out[i] = torch.from_numpy(pen)
         return out * self.cfg.instance_timing
 
@@ -478,11 +486,12 @@ class Pipeline:
                 odds = decoder_prior_logits(decoded)
             prior = self.answer_priors(odds, questions)
             logits = self.lingunet.answer_batch(self.memory_input(state), q, prior)
+            obs = state.observed_map().to(logits.dtype)
             if self.uses_timing:
                 labels = decoded[0].argmax(0) * state.observed_map()
-                logits = logits + self.timing_logits(state, questions, labels)
-            probs = torch.sigmoid(logits)
-            return probs * state.observed_map().to(probs.dtype)  # (Q, rows, cols)
+                probs = torch.sigmoid(logits) * obs
+                logits = logits + self.timing_logits(state, questions, labels, probs=probs)
+            return torch.sigmoid(logits) * obs  # (Q, rows, cols)
         g = state.geom
         if g.rows == 0 or g.cols == 0:
             raise ValueError("the memory is empty: no frame has been added")
@@ -497,7 +506,8 @@ class Pipeline:
             logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0), taps=True, prior=prior)
         logits = logits.float()
         if labels is not None:
-            logits = logits + self.timing_logits(state, questions, labels, box)
+            probs = torch.sigmoid(logits) * obs
+            logits = logits + self.timing_logits(state, questions, labels, box, probs)
         out[:, r0:r1, c0:c1] = torch.sigmoid(logits) * obs
         return out
 

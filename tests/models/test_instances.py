@@ -81,3 +81,31 @@ def test_tied_instances_are_all_answers_and_empty_masks_give_nothing() -> None:
     assert not timing_penalty(_mask(), bits, 0, 64, QuestionType.LAST).any()
     empty = np.zeros((40, 60), bool)
     assert not timing_penalty(empty, bits, 0, 64, QuestionType.FIRST).any()
+
+
+def test_an_instance_the_head_doubts_is_not_a_candidate() -> None:
+    """test that, given the answer probabilities, an instance whose answer mass is under
+    ``min_mass`` of the largest candidate's is passed over (the next latest one is chosen and
+    the doubted one is left as it was), and that without probabilities or at ``min_mass`` 0
+    the rule is the plain one."""
+    bits = _bits([(A, [3, 4]), (B, [10, 40]), (C, [50])])
+    probs = np.zeros((40, 60), np.float32)
+    probs[A] = 0.9  # 100 cells: mass 90
+    probs[B] = 0.05  # 150 cells: mass 7.5, under 0.1 of A's
+    plain = timing_penalty(_mask(), bits, 1, 120, QuestionType.LAST, min_cells=50)
+    assert (plain[B] == 0).all() and (plain[A] < 0).all()  # B, seen last, without the masses
+    pen = timing_penalty(_mask(), bits, 1, 120, QuestionType.LAST, min_cells=50,
+                         probs=probs, min_mass=0.1)  # fmt: skip
+    assert (pen[A] == 0).all()  # A is the latest candidate left
+    assert (pen[B] == 0).all()  # seen after A: clipped at 0, as any later non-candidate
+    assert (pen[~_mask()] == 0).all()
+    first = timing_penalty(_mask(), bits, 1, 120, QuestionType.FIRST, min_cells=50,
+                           probs=probs, min_mass=0.1)  # fmt: skip
+    assert (first[A] == 0).all() and np.allclose(first[B], (6 - 20) / 120)
+    probs[B] = 0.5  # mass 75: a candidate again
+    again = timing_penalty(_mask(), bits, 1, 120, QuestionType.LAST, min_cells=50,
+                           probs=probs, min_mass=0.1)  # fmt: skip
+    assert np.array_equal(again, plain)
+    off = timing_penalty(_mask(), bits, 1, 120, QuestionType.LAST, min_cells=50,
+                         probs=np.zeros_like(probs), min_mass=0.1)  # fmt: skip
+    assert np.array_equal(off, plain)  # no mass anywhere: nothing to weigh, the plain rule

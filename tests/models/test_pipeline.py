@@ -193,6 +193,45 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     if timing:
         assert torch.equal(fast[0], untimed[0])  # a spatial question: no timing
         assert not torch.allclose(fast[2:], untimed[2:])
+        # the candidates weighed by the answers' mass: both paths pass the same probabilities
+        pipe.cfg = replace(pipe.cfg, instance_min_mass=1.0)
+        ref_mass = pipe.answer_many(state, qs)
+        fast_mass = pipe.set_fast(True).answer_many(state, qs)
+        assert torch.allclose(fast_mass, ref_mass, atol=1e-5), (fast_mass - ref_mass).abs().max()
+        assert torch.equal(fast_mass[0], untimed[0])
+
+
+def test_the_timing_weighs_instances_by_the_answers_it_is_given() -> None:
+    """test that `Pipeline.timing_logits` passes over a table the answers doubt for a "last"
+    question when ``instance_min_mass`` is set (the earlier, well-answered table keeps its
+    logit and the doubted one is not chosen), and chooses by time alone without it."""
+    from dataclasses import replace
+
+    from models.temporal import TemporalState
+    from storage.conventions import category_id
+
+    pipe = tiny_pipeline()
+    pipe.cfg = replace(pipe.cfg, instance_timing=100.0)
+    geom = MapGeometry(0.0, 0.0, 0.02, 60, 60)
+    state = pipe.new_state()
+    state.geom = geom
+    bits = torch.zeros(60, 60, pipe.cfg.temporal_bins // 8, dtype=torch.uint8)
+    bits[5:25, 5:25, 0] = 1  # table A (400 cells): frame 0
+    bits[35:55, 35:55, 5] = 1  # table B: frames 40-47 (bin 40, width 1), the last one seen
+    state.temporal = TemporalState(bits.reshape(3600, -1), 0, 100)
+    labels = torch.zeros(60, 60, dtype=torch.int64)
+    labels[5:25, 5:25] = labels[35:55, 35:55] = category_id("table")
+    probs = torch.zeros(1, 60, 60)
+    probs[0, 5:25, 5:25] = 0.8
+    probs[0, 35:55, 35:55] = 0.02  # B's mass: 8, a fortieth of A's
+    q = ["where did you last see the table?"]
+    plain = pipe.timing_logits(state, q, labels, probs=probs)[0]
+    assert (plain[35:55, 35:55] == 0).all() and (plain[5:25, 5:25] == -40.0).all()
+    pipe.cfg = replace(pipe.cfg, instance_min_mass=0.1)
+    weighed = pipe.timing_logits(state, q, labels, probs=probs)[0]
+    assert (weighed == 0).all()  # A chosen; B, seen later and not a candidate, left as it is
+    probs[0, 35:55, 35:55] = 0.5
+    assert torch.equal(pipe.timing_logits(state, q, labels, probs=probs)[0], plain)
 
 
 def test_a_pipeline_whose_encoder_reads_heights_ingests_and_answers(tmp_path) -> None:
