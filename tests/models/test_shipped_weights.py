@@ -7,7 +7,8 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights (session 13's): Ours+temporal 0.239,
+# measured with these very settings for the shipped weights (session 13's; the same with session
+# 15's instance timing): Ours+temporal 0.239,
 # SMNetDecoder 0.209 over 22 questions (docs/models.md); the bounds leave a margin below that
 # (session 7's weights: 0.278 and 0.235 on this house, though worse over Table 1's 97
 # questions; without the instance timing Ours+temporal 0.239; before the decoder prior 0.181
