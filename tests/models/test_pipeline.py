@@ -193,12 +193,52 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     if timing:
         assert torch.equal(fast[0], untimed[0])  # a spatial question: no timing
         assert not torch.allclose(fast[2:], untimed[2:])
-        # the candidates weighed by the answers' mass: both paths pass the same probabilities
-        pipe.cfg = replace(pipe.cfg, instance_min_mass=1.0)
-        ref_mass = pipe.answer_many(state, qs)
-        fast_mass = pipe.set_fast(True).answer_many(state, qs)
-        assert torch.allclose(fast_mass, ref_mass, atol=1e-5), (fast_mass - ref_mass).abs().max()
-        assert torch.equal(fast_mass[0], untimed[0])
+
+
+def test_both_paths_weigh_the_instances_by_the_same_answers(monkeypatch) -> None:
+    """test that with ``instance_min_mass`` the fast path (observed box, cached encoding) and
+    the reference path (whole map) give the timing the same untimed answers: on a memory of
+    stripes, each decoded category has several instances seen at different times, the filter
+    changes the answers, and both paths change them alike."""
+    from dataclasses import replace
+
+    from models.lingunet import LingUNet
+    from models.memory import SceneMemory
+    from models.temporal import TemporalState
+    from storage.conventions import CATEGORIES
+
+    monkeypatch.setattr(Pipeline, "_autocast", lambda self: torch.autocast("cpu", enabled=False))
+    torch.manual_seed(0)
+    pipe = tiny_pipeline()
+    pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, global_context=True,
+                                     decoder_prior=True))  # fmt: skip
+    for p in [*pipe.lingunet.parameters(), *pipe.memory_model.decoder.parameters()]:
+        p.data.normal_(0, 0.3)
+    pipe.cfg = replace(pipe.cfg, instance_timing=50.0)
+    state = SceneMemory.create(pipe.memory_model.config.mem_dim, MapGeometry(0, 0, 0.02, 200, 200),
+                               pipe.cfg.temporal_bins)  # fmt: skip
+    obs = torch.zeros(200, 200, dtype=torch.bool)
+    obs[20:180, 20:180] = True
+    flat = obs.reshape(-1)
+    stripe = torch.arange(200) // 16  # 16-row stripes of two alternating features
+    feats = (torch.rand(2, state.features.shape[1]) * 2 - 1)[stripe % 2]  # (200, C) by row
+    state.features[flat] = feats[:, None, :].expand(200, 200, -1).reshape(200 * 200, -1)[flat]
+    state.observed[flat] = True
+    when = (stripe * 7)[:, None].expand(200, 200).reshape(-1)  # each stripe seen at its frame
+    bits = torch.zeros(200 * 200, pipe.cfg.temporal_bins // 8, dtype=torch.uint8)
+    bits[torch.arange(len(bits)), when // 8] = (1 << (when % 8)).to(torch.uint8)
+    bits[~flat] = 0
+    state.temporal = TemporalState(bits, 0, 100)
+    decoded = pipe.class_probs(state)[0].argmax(0)[obs].unique().tolist()
+    qs = [f"where did you {w} see the {CATEGORIES[k - 1]}?"
+          for w in ("first", "last") for k in decoded if k > 0]  # fmt: skip
+    assert qs
+    plain = pipe.answer_many(state, qs)
+    pipe.cfg = replace(pipe.cfg, instance_min_mass=1.0)  # only the largest mass competes
+    fast = pipe.answer_many(state, qs)
+    ref = pipe.set_fast(False).answer_many(state, qs)
+    assert not torch.allclose(fast, plain, atol=1e-3)
+    assert torch.allclose(fast, ref, atol=1e-5), (fast - ref).abs().max()
 
 
 def test_the_timing_weighs_instances_by_the_answers_it_is_given() -> None:
@@ -217,7 +257,7 @@ def test_the_timing_weighs_instances_by_the_answers_it_is_given() -> None:
     state.geom = geom
     bits = torch.zeros(60, 60, pipe.cfg.temporal_bins // 8, dtype=torch.uint8)
     bits[5:25, 5:25, 0] = 1  # table A (400 cells): frame 0
-    bits[35:55, 35:55, 5] = 1  # table B: frames 40-47 (bin 40, width 1), the last one seen
+    bits[35:55, 35:55, 5] = 1  # table B: frame 40 (bin 40 = byte 5, bit 0), the last one seen
     state.temporal = TemporalState(bits.reshape(3600, -1), 0, 100)
     labels = torch.zeros(60, 60, dtype=torch.int64)
     labels[5:25, 5:25] = labels[35:55, 35:55] = category_id("table")
