@@ -18,7 +18,6 @@ each in percent, over the first / last questions, and writes the candidates to O
 
 from __future__ import annotations
 
-import functools
 import itertools
 import json
 import sys
@@ -31,14 +30,13 @@ import models.memory as memory
 from models._evalmodels import Method, load_models
 from models.evaluate import (
     EvalConfig,
-    _answer_probs,
     _channels_last,
     _ingest_tour,
-    _map_input,
     _Timer,
+    _topdown_outputs,
+    set_timing_weight,
 )
 from models.instances import instance_times
-from models.lingunet import decoder_prior_logits
 from models.metrics import mask_scores, to_grid
 from models.question import QuestionType, parse_question
 from storage.conventions import category_id
@@ -80,7 +78,8 @@ def candidates(weights: str, tours: list[str]) -> list[dict]:
     models = load_models(weights)
     _channels_last(models)
     m = Method.OURS_TEMPORAL
-    head, thr = models.heads[m], models.thresholds[m]
+    thr = models.thresholds[m]
+    set_timing_weight(models.heads[m], 0.0)  # the answers without the timing
     cfg, timer = EvalConfig(), _Timer()
     out: list[dict] = []
     for path in tours:
@@ -95,10 +94,7 @@ def candidates(weights: str, tours: list[str]) -> list[dict]:
         mm = models.ingest.memory_model
         decoded = mm.class_probs(mm.decoder_input(state), observed)
         labels = (decoded[0].argmax(0) * observed).numpy()
-        prior = head.answer_priors(decoder_prior_logits(decoded), ing.texts)
-        temporal = functools.cache(state.temporal_map)
-        probs = _answer_probs(head.lingunet, _map_input(head, state, temporal), ing.q_emb[m],
-                              observed, cfg.question_batch, prior)  # fmt: skip
+        probs = _topdown_outputs(ing, models, [m], cfg, timer)[m].values  # (Q, R, Cc)
         bits = t.bits.reshape(g.rows, g.cols, -1)
         gobs = gt.observed_map.astype(bool)
         for i, text in enumerate(ing.texts):

@@ -3,14 +3,13 @@
     python3 docs/experiments/probe_specks.py WEIGHTS TOUR.mcap [TOUR.mcap ...]
 
 Ingests each tour once, answers every question with Ours+temporal and Ours as `emqa eval`'s
-reference path does (decoder prior and instance timing included) at their calibrated
-thresholds, then drops the mask's 8-connected components smaller than K cells before scoring.
-Prints the mean top-down IoU (all, by type) for each K, percent.
+reference path does (`_topdown_outputs`: decoder prior and instance timing included) at their
+calibrated thresholds, then drops the mask's 8-connected components smaller than K cells
+before scoring. Prints the mean top-down IoU (all, by type) for each K, percent.
 """
 
 from __future__ import annotations
 
-import functools
 import sys
 
 import cv2
@@ -18,15 +17,7 @@ import numpy as np
 import torch
 
 from models._evalmodels import Method, load_models
-from models.evaluate import (
-    EvalConfig,
-    _answer_probs,
-    _channels_last,
-    _ingest_tour,
-    _map_input,
-    _Timer,
-)
-from models.lingunet import decoder_prior_logits
+from models.evaluate import EvalConfig, _channels_last, _ingest_tour, _Timer, _topdown_outputs
 from models.metrics import mask_scores, to_grid
 from models.question import parse_question
 
@@ -45,20 +36,10 @@ def main(weights: str, tours: list[str]) -> None:
         if ing is None:
             continue
         state, gt = ing.state, ing.gt
-        observed = state.observed_map()
-        mm = models.ingest.memory_model
-        decoded = mm.class_probs(mm.decoder_input(state), observed)
-        labels = decoded[0].argmax(0) * observed
         gobs = gt.observed_map.astype(bool)
-        temporal = functools.cache(state.temporal_map)
+        got = _topdown_outputs(ing, models, list(METHODS), cfg, timer)  # as `emqa eval`
         for m in METHODS:
-            head, thr = models.heads[m], models.thresholds[m]
-            prior = head.answer_priors(decoder_prior_logits(decoded), ing.texts)
-            timing = (functools.partial(head.timing_logits, state, ing.texts, labels, None)
-                      if head.uses_timing else None)  # fmt: skip
-            x = _map_input(head, state, temporal)
-            probs = _answer_probs(head.lingunet, x, ing.q_emb[m], observed, cfg.question_batch,
-                                  prior, timing)  # fmt: skip
+            probs, thr = got[m].values, got[m].threshold
             for i, text in enumerate(ing.texts):
                 truth = np.isin(gt.instance_map, ing.answers[i]) & gobs
                 ans = (probs[i] >= thr).numpy().astype(np.uint8)
