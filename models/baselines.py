@@ -37,6 +37,7 @@ __all__ = [
     "EgoSemSegMap",
     "LangOnly",
     "LangOnlyConfig",
+    "egobuffer_feats",
     "smnet_decoder_answer",
     "stitch_chunks",
 ]
@@ -108,6 +109,18 @@ class EgoBufferMode(StrEnum):
     AVG = "avg"
     GRU = "gru"
     ATTN = "attn"
+
+
+EGOBUFFER_FEAT_UPSAMPLE = 2
+
+
+def egobuffer_feats(feats: torch.Tensor) -> torch.Tensor:
+    """The encoder's network features (B, C, h, w), before its ``feat_upsample``, as the
+    EgoBuffer heads read them: enlarged bilinearly by 2 (the resolution the shipped heads were
+    trained at), whatever resolution the memory projects at."""
+    return F.interpolate(
+        feats, scale_factor=EGOBUFFER_FEAT_UPSAMPLE, mode="bilinear", align_corners=False
+    )
 
 
 @dataclass(frozen=True)

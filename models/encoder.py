@@ -49,7 +49,8 @@ class EncoderConfig:
         back at the frame's size, features at ``round(H * input_scale) / out_stride``.
     feat_upsample: the feature map is enlarged bilinearly by this factor after the network (no
         parameters: denser projection for the cost of an interpolation; training the
-        segmentation never pays for it).
+        segmentation never pays for it). `models.projection.project` can do it for the winning
+        pixels only (``forward(..., upsample=False)`` and its ``feat_upsample``).
     height_input: the depth stem also reads each pixel's height above the camera (world z,
         metres), so that a table top and a bed are told apart by how high they are, whatever
         their colour and wherever they fall in the frame.
@@ -183,11 +184,13 @@ class RGBDEncoder(nn.Module, Checkpointable):
         self.register_buffer("rgb_std", torch.tensor(_RGB_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(
-        self, rgb: torch.Tensor, depth_m: torch.Tensor
+        self, rgb: torch.Tensor, depth_m: torch.Tensor, upsample: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """rgb: (B, 3, H, W) in [0, 1], depth_m: (B, 1, H, W) metres (with ``height_input``
         (B, 2, H, W), `depth_input`'s) -> (seg_logits (B, num_classes, H, W),
-        feats (B, feat_dim, ceil(H/s), ceil(W/s)))."""
+        feats (B, feat_dim, h, w)): h, w the network's ``ceil(round(H * input_scale) /
+        out_stride)`` times ``feat_upsample``, or without ``upsample`` before it
+        (`upsample_feats` makes them)."""
         if rgb.shape[-2:] != depth_m.shape[-2:]:
             raise ValueError(
                 f"rgb {tuple(rgb.shape)} and depth {tuple(depth_m.shape)} differ in size"
@@ -204,11 +207,15 @@ class RGBDEncoder(nn.Module, Checkpointable):
         logits, feats = self.forward_scaled(rgb, depth_m)
         if logits.shape[-2:] != out_size:
             logits = F.interpolate(logits, size=out_size, mode="bilinear", align_corners=False)
-        if self.config.feat_upsample != 1:
-            feats = F.interpolate(
-                feats, scale_factor=self.config.feat_upsample, mode="bilinear", align_corners=False
-            )
-        return logits, feats
+        return logits, self.upsample_feats(feats) if upsample else feats
+
+    def upsample_feats(self, feats: torch.Tensor, factor: int | None = None) -> torch.Tensor:
+        """The network's features (B, C, h, w) enlarged bilinearly by ``factor`` (default
+        ``feat_upsample``)."""
+        factor = self.config.feat_upsample if factor is None else factor
+        if factor == 1:
+            return feats
+        return F.interpolate(feats, scale_factor=factor, mode="bilinear", align_corners=False)
 
     def depth_input(
         self, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor | np.ndarray

@@ -45,7 +45,7 @@ from models._evalmodels import (
     RandomSizes,
     load_models,
 )
-from models.baselines import EgoBuffer, EgoSemSegMap, LangOnly, stitch_chunks
+from models.baselines import EgoBuffer, EgoSemSegMap, LangOnly, egobuffer_feats, stitch_chunks
 from models.lingunet import LingUNet, decoder_prior_logits
 from models.memory import SceneMemory
 from models.metrics import (
@@ -163,10 +163,11 @@ def _egobuffer_answers(net: EgoBuffer, feats: torch.Tensor, q: torch.Tensor) -> 
 
 def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.Tensor, ...]:
     """`Pipeline.update_memory` for one encoder batch, keeping the encoder's outputs:
-    (seg_logits (B, K, H, W), feats (B, feat_dim, h, w))."""
-    logits, feats = pipe.segment_and_encode(frames.rgb, frames.depth_m, frames.intr, frames.c2w)
-    pipe._grow_for(state, feats, frames)
-    proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom)
+    (seg_logits (B, K, H, W), feats (B, feat_dim, h, w) as `Pipeline.encode_for_memory`)."""
+    logits, feats = pipe.encode_for_memory(frames)
+    up = pipe.feat_upsample
+    pipe._grow_for(state, feats, frames, up)
+    proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom, up)
     pipe.memory_model.step(state, proj, pipe.cfg.memory_quant, pipe.cfg.height_gate_m)
     return logits, feats
 
@@ -186,13 +187,14 @@ class _ChunkStitcher:
         self.heads, self.geom, self.steps, self.timer = heads, geom, steps, timer
         n_q = next(iter(heads.values()))[1].shape[0] if heads else 0
         self.maps = {m: torch.zeros(n_q, geom.rows, geom.cols) for m in heads}  # (Q, R, Cc)
-        self.feats: list[torch.Tensor] = []  # (b, C, h, w) batches of the open chunk
+        self.feats: list[torch.Tensor] = []  # (b, C, h, w) batches of the open chunk, as read
         self.c2w: list[torch.Tensor] = []  # (b, 4, 4)
 
     def add(self, feats: torch.Tensor, c2w: torch.Tensor) -> None:
+        """feats (b, C, h, w): the encoder's network features (`egobuffer_feats`)."""
         if not self.heads:
             return
-        self.feats.append(feats)
+        self.feats.append(egobuffer_feats(feats))
         self.c2w.append(c2w)
         while sum(len(f) for f in self.feats) >= self.steps:
             self._run(self.steps)
@@ -287,7 +289,7 @@ def _ingest_tour(
             logits, feats = _ingest(pipe, state, frames)
         if semseg is not None:
             with timer.time(Method.EGO_SEMSEG):
-                s = logits.shape[-2] // feats.shape[-2]  # labels at the memory's resolution
+                s = logits.shape[-2] // (feats.shape[-2] * pipe.feat_upsample)  # the memory's
                 semseg.update(
                     F.avg_pool2d(logits, s) if s > 1 else logits,
                     frames.depth_m,

@@ -294,17 +294,33 @@ class Pipeline:
             self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins, device
         )
 
+    @property
+    def feat_upsample(self) -> int:
+        """What `project` is told of the features `encode_for_memory` gives: the encoder's
+        ``feat_upsample`` (the features come before it; only the winning pixels are
+        interpolated)."""
+        return self.encoder.config.feat_upsample
+
+    def encode_for_memory(self, frames: Frames) -> tuple[torch.Tensor, torch.Tensor]:
+        """`segment_and_encode` of frames as `update_memory` projects them: (seg_logits,
+        feats (B, C, h, w) standing for their ``feat_upsample`` times finer map)."""
+        return self.segment_and_encode(
+            frames.rgb, frames.depth_m, frames.intr, frames.c2w, upsample=False
+        )
+
     def encode(
         self, rgb: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics | None = None,
-        c2w: torch.Tensor | None = None,
+        c2w: torch.Tensor | None = None, upsample: bool = True,
     ) -> torch.Tensor:  # fmt: skip
         """rgb (B, 3, H, W) in [0, 1], depth_m (B, 1, H, W) -> feats (B, feat_dim, h, w).
-        ``intr`` and ``c2w`` (B, 4, 4): needed by an encoder with the height input."""
-        return self.segment_and_encode(rgb, depth_m, intr, c2w)[1]
+        ``intr`` and ``c2w`` (B, 4, 4): needed by an encoder with the height input.
+        ``upsample`` False: the network's features, before the encoder's ``feat_upsample``
+        (`project` with ``feat_upsample`` interpolates the winning pixels only)."""
+        return self.segment_and_encode(rgb, depth_m, intr, c2w, upsample)[1]
 
     def segment_and_encode(
         self, rgb: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics | None = None,
-        c2w: torch.Tensor | None = None,
+        c2w: torch.Tensor | None = None, upsample: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
         """The encoder's (seg_logits (B, 13, H, W), feats (B, feat_dim, h, w)), float32,
         on the fast or the reference path (`encode`'s arguments)."""
@@ -313,23 +329,28 @@ class Pipeline:
                 raise ValueError("this encoder reads each pixel's height: pass intr and c2w")
             depth_m = self.encoder.depth_input(depth_m, intr, c2w)
         if not self.fast:
-            return self.encoder(rgb, depth_m)
+            return self.encoder(rgb, depth_m, upsample)
         cl = torch.channels_last
         with self._autocast():
-            logits, feats = self.encoder(rgb.contiguous(memory_format=cl),
-                                         depth_m.contiguous(memory_format=cl))  # fmt: skip
-        return logits.float().contiguous(), feats.float().contiguous()
+            logits, feats = self.encoder(
+                rgb.contiguous(memory_format=cl), depth_m.contiguous(memory_format=cl), upsample
+            )
+        # not upsampled, the channels-last features go to `project`'s HWC gather as they are
+        feats = feats.float().contiguous() if upsample else feats.float()
+        return logits.float().contiguous(), feats
 
     def project(
         self, feats: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor,
-        geom: MapGeometry,
+        geom: MapGeometry, feat_upsample: int = 1,
     ) -> Projection:  # fmt: skip
         """`models.projection.project` with this pipeline's depth limits."""
         return project(feats, depth_m, intr, c2w, geom, self.cfg.max_depth_m,
-                       self.cfg.max_above_camera_m)  # fmt: skip
+                       self.cfg.max_above_camera_m, feat_upsample)  # fmt: skip
 
-    def _grow_for(self, state: SceneMemory, feats: torch.Tensor, frames: Frames) -> None:
-        h, w = feats.shape[-2:]
+    def _grow_for(
+        self, state: SceneMemory, feats: torch.Tensor, frames: Frames, feat_upsample: int = 1
+    ) -> None:
+        h, w = (feat_upsample * n for n in feats.shape[-2:])
         depth = downsample_depth(frames.depth_m, h, w)  # (B, 1, h, w) as project samples it
         ext = valid_extent(depth, frames.intr.scaled(w, h), frames.c2w, self.cfg.max_depth_m,
                            self.cfg.max_above_camera_m)  # fmt: skip
@@ -343,9 +364,10 @@ class Pipeline:
         """Add frames to a tour's memory (in place; returned for chaining)."""
         for lo in range(0, len(frames), self.cfg.encode_batch):
             part = frames.slice(lo, lo + self.cfg.encode_batch)
-            feats = self.encode(part.rgb, part.depth_m, part.intr, part.c2w)  # (b, C, h, w)
-            self._grow_for(state, feats, part)
-            proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom)
+            feats = self.encode_for_memory(part)[1]
+            up = self.feat_upsample  # feats (b, C, h, w) stand for (b, C, up*h, up*w)
+            self._grow_for(state, feats, part, up)
+            proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom, up)
             self.memory_model.step(state, proj, self.cfg.memory_quant, self.cfg.height_gate_m)
         return state
 

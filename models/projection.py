@@ -8,6 +8,11 @@ points more than ``max_above_camera_m`` (0.5 m, as SMNet) above the camera. Per 
 pixel with the highest world z wins (a z-buffer seen from above); ties go to the lowest pixel
 index (row-major), so the result is deterministic.
 
+Features may come coarser than the projection's pixels (``feat_upsample`` f: a (h, w) feature map
+stands for the (f*h, f*w) map that bilinear upsampling, ``align_corners=False``, would make): the
+winners are then chosen at the fine resolution and only their features are interpolated, so that
+the cost of a finer projection grows with the cells it fills rather than with its pixels.
+
 Geometry is computed in float64 (as `storage.conventions.backproject`), features keep their dtype.
 """
 
@@ -27,6 +32,7 @@ __all__ = [
     "downsample_depth",
     "frame_points",
     "project",
+    "upsampled_at",
     "valid_extent",
 ]
 
@@ -39,7 +45,8 @@ class Projection:
 
     frame: (N,) int64 frame index within the batch; cell: (N,) int64 flat cell ``row*cols+col``;
     feats: (N, C) features of the winning pixels; height_m: (N,) float64 their world z;
-    pixel: (N,) int64 flat index ``v*w+u`` of the winning pixel in the feature-resolution image.
+    pixel: (N,) int64 flat index ``v*w+u`` of the winning pixel in the projection's image (the
+    features' resolution times ``feat_upsample``).
     """
 
     frame: torch.Tensor
@@ -136,6 +143,33 @@ def valid_extent(
     return lo[0], lo[1], hi[0], hi[1]
 
 
+def upsampled_at(feats: torch.Tensor, factor: int, pixel: torch.Tensor) -> torch.Tensor:
+    """Rows of ``F.interpolate(feats, scale_factor=factor, mode="bilinear",
+    align_corners=False)`` at flat pixels of the batch, without making the whole map.
+
+    feats: (B, C, h, w); pixel: (N,) int64 ``b*(H*W) + v*W + u`` with H, W = factor*h, factor*w.
+    Returns (N, C) in feats' dtype.
+    """
+    b, c, h, w = feats.shape
+    flat = feats.permute(0, 2, 3, 1).reshape(b * h * w, c)  # (B*h*w, C) HWC
+    if factor == 1:
+        return flat[pixel]
+    big_w = factor * w
+    frame, rest = pixel // (factor * h * big_w), pixel % (factor * h * big_w)
+
+    def taps(i: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        src = ((i.to(feats.dtype) + 0.5) * (1.0 / factor) - 0.5).clamp_min(0.0)  # as interpolate
+        lo = src.long()
+        return lo, (lo + 1).clamp_max(n - 1), (src - lo.to(feats.dtype))[:, None]
+
+    y0, y1, ly = taps(rest // big_w, h)
+    x0, x1, lx = taps(rest % big_w, w)
+    base = frame * (h * w)
+    top = flat[base + y0 * w + x0] * (1 - lx) + flat[base + y0 * w + x1] * lx
+    bottom = flat[base + y1 * w + x0] * (1 - lx) + flat[base + y1 * w + x1] * lx
+    return top * (1 - ly) + bottom * ly
+
+
 def project(
     feats: torch.Tensor,
     depth_m: torch.Tensor,
@@ -144,14 +178,18 @@ def project(
     geom: MapGeometry,
     max_depth_m: float | None = None,
     max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
+    feat_upsample: int = 1,
 ) -> Projection:
     """Project a batch of feature maps onto the map's cells, highest point winning per cell.
 
-    feats: (B, C, h, w); depth_m: (B, 1, H, W) metres at the full resolution ``intr`` describes,
-    H, W integer multiples of h, w (sampled down with `downsample_depth`); c2w: (B, 4, 4) or
-    (4, 4) camera-to-world. Returns a `Projection` sorted by (frame, cell).
+    feats: (B, C, h, w), standing for their bilinear upsampling by ``feat_upsample`` (the
+    module's docstring); depth_m: (B, 1, H, W) metres at the full resolution ``intr``
+    describes, H, W integer multiples of the projection's ``feat_upsample * (h, w)`` (sampled
+    down with `downsample_depth`); c2w: (B, 4, 4) or (4, 4) camera-to-world. Returns a
+    `Projection` sorted by (frame, cell).
     """
-    b, c, h, w = feats.shape
+    b, h0, w0 = feats.shape[0], *feats.shape[-2:]
+    h, w = feat_upsample * h0, feat_upsample * w0
     depth = downsample_depth(depth_m, h, w)  # (B, 1, h, w)
     intr_f = intr if (intr.width, intr.height) == (w, h) else intr.scaled(w, h)
     c2w_t = torch.as_tensor(c2w, dtype=torch.float64, device=feats.device)
@@ -173,11 +211,10 @@ def project(
     cand = torch.where(z == zmax[group], flat_pix, torch.iinfo(torch.int64).max)
     win = torch.full((n,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=z.device)
     win = win.scatter_reduce(0, group, cand, reduce="amin")  # (N,) lowest winning pixel
-    flat_feats = feats.permute(0, 2, 3, 1).reshape(b * h * w, c)  # (B*h*w, C) HWC
     return Projection(
         frame=uniq // n_cells,
         cell=uniq % n_cells,
-        feats=flat_feats[win],  # (N, C)
+        feats=upsampled_at(feats, feat_upsample, win),  # (N, C)
         height_m=pts.reshape(-1, 3)[win, 2],  # (N,)
         pixel=win % (h * w),
         n_frames=b,

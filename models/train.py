@@ -28,6 +28,7 @@ and ``langonly/`` for the evaluator, and ``train_log.json`` with what each stage
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -41,7 +42,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode, LangOnly, LangOnlyConfig
+from models.baselines import (
+    EgoBuffer,
+    EgoBufferConfig,
+    EgoBufferMode,
+    LangOnly,
+    LangOnlyConfig,
+    egobuffer_feats,
+)
 from models.data import HouseData, load_house, tour_files
 from models.encoder import EncoderConfig, RGBDEncoder
 from models.lingunet import LingUNet, LingUNetConfig, decoder_prior_logits
@@ -386,12 +394,13 @@ def train_encoder(
 
 
 def _window_inputs(house: HouseData, t: ShortTour, encoder: RGBDEncoder, chunk: int = 40):
-    """Encoder features of a short tour's frames (``chunk`` frames a pass), and its
-    ground-truth semantic crop."""
+    """Encoder features of a short tour's frames (``chunk`` frames a pass; the network's, before
+    the encoder's ``feat_upsample``, which `_build_memory` applies to the winning pixels), and
+    its ground-truth semantic crop."""
     idx = np.arange(t.start, t.start + t.length)
     rgb, depth = house.tensors(idx, encoder.config.height_input)
     with torch.no_grad(), _autocast():
-        parts = [encoder(rgb[i : i + chunk], depth[i : i + chunk])[1].float()
+        parts = [encoder(rgb[i : i + chunk], depth[i : i + chunk], upsample=False)[1].float()
                  for i in range(0, len(idx), chunk)]  # fmt: skip
     feats = torch.cat(parts)  # (T, feat_dim, h, w)
     size = t.geom.rows
@@ -423,13 +432,14 @@ def _short_tours(
 
 
 def _build_memory(
-    model: SceneMemoryModel, feats, depth, c2w, house: HouseData, t: ShortTour, pcfg: PipelineConfig
-) -> tuple[SceneMemory, torch.Tensor]:
-    """A short tour's memory on its crop; returns (state, features after the update)."""
+    model: SceneMemoryModel, feats, depth, c2w, house: HouseData, t: ShortTour,
+    pcfg: PipelineConfig, up: int,
+) -> tuple[SceneMemory, torch.Tensor]:  # fmt: skip
+    """A short tour's memory on its crop from `_window_inputs`' features (``up``: the
+    encoder's ``feat_upsample``); returns (state, features after the update)."""
     state = SceneMemory.create(model.config.mem_dim, t.geom, pcfg.temporal_bins)
-    h, w = feats.shape[-2:]
-    proj = project(feats, depth, house.intr.scaled(w, h), c2w, t.geom, pcfg.max_depth_m,
-                   pcfg.max_above_camera_m)  # fmt: skip
+    proj = project(feats, depth, house.intr, c2w, t.geom, pcfg.max_depth_m,
+                   pcfg.max_above_camera_m, up)  # fmt: skip
     new = model.step(state, proj, gate_m=pcfg.height_gate_m)
     return state, new
 
@@ -444,7 +454,9 @@ def _decoder_samples(
     with torch.no_grad():
         for t in _short_tours(house, rng, count, length, size):
             feats, depth, c2w, sem = _window_inputs(house, t, encoder)
-            state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            state, _ = _build_memory(
+                model, feats, depth, c2w, house, t, pcfg, encoder.config.feat_upsample
+            )
             x = model.decoder_input(state).half()
             out.append((x, sem[None], state.observed_map()[None]))
     return out
@@ -483,7 +495,9 @@ def train_memory(
         house = next(houses)
         for t in _short_tours(house, rng, 10):
             feats, depth, c2w, sem = _window_inputs(house, t, encoder)
-            state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            state, _ = _build_memory(
+                model, feats, depth, c2w, house, t, pcfg, encoder.config.feat_upsample
+            )
             logits = model.decode(model.decoder_input(state))  # its features: the new states
             loss = masked_cross_entropy(logits, sem[None], state.observed_map()[None])
             opt.zero_grad(set_to_none=True)
@@ -661,7 +675,9 @@ def _eval_memory(
     preds, targets = [], []
     for t in _short_tours(house, np.random.default_rng(7), n, length, size):
         feats, depth, c2w, sem = _window_inputs(house, t, encoder)
-        state, _new = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+        state, _new = _build_memory(
+            model, feats, depth, c2w, house, t, pcfg, encoder.config.feat_upsample
+        )
         logits = model.decode(model.decoder_input(state))
         obs = state.observed_map().numpy()
         preds.append(logits.argmax(1)[0].numpy()[obs])
@@ -687,7 +703,9 @@ def _qa_samples(
             if not t.questions:
                 continue
             feats, depth, c2w, _ = _window_inputs(house, t, encoder)
-            state, _ = _build_memory(model, feats, depth, c2w, house, t, pcfg)
+            state, _ = _build_memory(
+                model, feats, depth, c2w, house, t, pcfg, encoder.config.feat_upsample
+            )
             obs = np.zeros(size * size, bool)
             for o in t.observed:
                 obs[o] = True
@@ -966,7 +984,7 @@ def train_egobuffer(
         for t in _short_tours(house, rng, 12):
             if not t.questions:
                 continue
-            feats = _window_inputs(house, t, encoder)[0]  # (T, C, h, w)
+            feats = egobuffer_feats(_window_inputs(house, t, encoder)[0])  # (T, C, h, w)
             targets = _egobuffer_targets(house, t).float()
             texts = [q["question"] for q in t.questions]
             for name, (head, qenc) in heads.items():
@@ -992,6 +1010,20 @@ def train_egobuffer(
     }
 
 
+def _set_feat_upsample(path: Path, factor: int, record: dict, say: Callable[[str], None]) -> None:
+    """The encoder checkpoint at ``path`` with ``feat_upsample`` = ``factor`` (its tensors
+    unchanged); noted in the training record's encoder entry."""
+    if factor not in (1, 2, 4):
+        raise ValueError(f"feat_upsample must be 1, 2 or 4, not {factor}")
+    encoder = RGBDEncoder.from_checkpoint(path)
+    if encoder.config.feat_upsample != factor:
+        say(f"encoder: features projected at {factor}x the network's resolution "
+            f"(was {encoder.config.feat_upsample}x)")  # fmt: skip
+        encoder.config = dataclasses.replace(encoder.config, feat_upsample=factor)
+        encoder.save_checkpoint(path)
+    record.setdefault("encoder", {})["feat_upsample"] = factor
+
+
 def train(
     data: str | Path,
     out: str | Path,
@@ -1002,10 +1034,15 @@ def train(
     pose_noise: str = "none",
     encoder_recolour: float = 0.0,
     encoder_height: bool = False,
+    feat_upsample: int | None = None,
 ) -> dict:
     """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
     ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
-    from noisy poses (the paper's retraining study); the labels stay exact."""
+    from noisy poses (the paper's retraining study); the labels stay exact.
+    ``feat_upsample`` (None: the encoder's own, 2 for a new one): the encoder's features are
+    projected at this many times the network's resolution (4: the frame's full 320x240),
+    written into ``encoder.safetensors``'s config before the later stages (the encoder's
+    weights do not depend on it; the memory and the heads do, so retrain them)."""
     data, out = Path(data), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.json"
@@ -1026,6 +1063,8 @@ def train(
         "qa": train_qa,
         "egobuffer": train_egobuffer,
     }
+    if feat_upsample is not None and (out / outputs["encoder"]).exists():
+        _set_feat_upsample(out / outputs["encoder"], feat_upsample, record, say)
     for stage in stages:
         if (out / outputs[stage]).exists() and not restart and stage in record:
             say(f"{stage}: already trained ({out / outputs[stage]}), skipped")
@@ -1042,6 +1081,10 @@ def train(
         result["data"] = str(data)
         result["wall_s"] = round(time.time() - t0, 1)
         record[stage] = result
+        if stage == "encoder" and feat_upsample is not None:
+            _set_feat_upsample(out / outputs["encoder"], feat_upsample, record, say)
+        elif stage != "encoder":
+            result["feat_upsample"] = record.get("encoder", {}).get("feat_upsample", 2)
         if stage == "memory":  # its memory.safetensors replaced the grown decoders'
             record.pop("context", None)
             record.pop("height", None)

@@ -104,10 +104,11 @@ def ingest_in_process(
             t0 = time.perf_counter()
             f = _frames(frames[lo : lo + batch])
             t1 = time.perf_counter()
-            feats = pipe.encode(f.rgb, f.depth_m, f.intr, f.c2w)
+            feats = pipe.encode_for_memory(f)[1]
             t2 = time.perf_counter()
-            pipe._grow_for(state, feats, f)
-            proj = pipe.project(feats, f.depth_m, f.intr, f.c2w, state.geom)
+            up = pipe.feat_upsample  # as `Pipeline.update_memory`
+            pipe._grow_for(state, feats, f, up)
+            proj = pipe.project(feats, f.depth_m, f.intr, f.c2w, state.geom, up)
             t3 = time.perf_counter()
             new = pipe.memory_model.update(
                 state.features, proj, quant, state.observed, state.top_mm, pipe.cfg.height_gate_m

@@ -178,7 +178,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     record = train(args.data, args.out, stages, minutes, say, restart=args.restart,
                    pose_noise=str(PoseNoise.parse(args.pose_noise)),
                    encoder_recolour=args.encoder_recolour,
-                   encoder_height=args.encoder_height)  # fmt: skip
+                   encoder_height=args.encoder_height,
+                   feat_upsample=args.feat_upsample)  # fmt: skip
     print(json.dumps(record))
     return 0
 
@@ -589,6 +590,15 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the encoder also reads each pixel's height above the camera (off in the shipped "
         "encoder)",
+    )
+    tr.add_argument(
+        "--feat-upsample",
+        type=int,
+        choices=(1, 2, 4),
+        default=None,
+        help="project the encoder's features at this many times its network's resolution "
+        "(2: the shipped 160x120; 4: the frame's full 320x240), written into the encoder's "
+        "config before the later stages; retrain memory and qa after a change",
     )
     tr.add_argument("--memory-minutes", type=float, default=47.0)
     tr.add_argument("--context-minutes", type=float, default=30.0)

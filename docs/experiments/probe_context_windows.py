@@ -58,9 +58,8 @@ def main(old_dir: str, new_dir: str, tour: str) -> None:
             for t in tours:
                 feats, depth, c2w, sem = _window_inputs(house, t, encoder)
                 state = SceneMemory.create(old.config.mem_dim, t.geom, pcfg.temporal_bins)
-                h, w = feats.shape[-2:]
-                proj = project(feats, depth, house.intr.scaled(w, h), c2w, t.geom,
-                               pcfg.max_depth_m, pcfg.max_above_camera_m)  # fmt: skip
+                proj = project(feats, depth, house.intr, c2w, t.geom, pcfg.max_depth_m,
+                               pcfg.max_above_camera_m, encoder.config.feat_upsample)  # fmt: skip
                 old.step(state, proj, pcfg.memory_quant, pcfg.height_gate_m)
                 obs = state.observed_map().numpy()
                 row = {"start": int(t.start)}

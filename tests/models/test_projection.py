@@ -89,6 +89,26 @@ def test_batched_projection_matches_brute_force() -> None:
         assert torch.equal(got, want)
 
 
+def test_coarse_features_project_as_their_upsampled_map() -> None:
+    """test that features handed over coarse with ``feat_upsample`` 2 and 4 (the winners chosen
+    at the fine resolution, only theirs interpolated) give the projection of the whole
+    bilinearly upsampled map: the same cells, pixels and heights, the same features to float
+    rounding; and that the coarse map is not a stand-in for the fine one without the factor."""
+    fr = random_frames(3, seed=2, h=48, w=64)
+    for up in (2, 4):
+        coarse = torch.randn(3, 6, 48 // (2 * up), 64 // (2 * up))
+        fine = torch.nn.functional.interpolate(
+            coarse, scale_factor=up, mode="bilinear", align_corners=False
+        )
+        want = project(fine, fr.depth_m, fr.intr, fr.c2w, GEOM)
+        got = project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM, feat_upsample=up)
+        for name in ("frame", "cell", "pixel", "height_m"):
+            assert torch.equal(getattr(got, name), getattr(want, name)), (up, name)
+        torch.testing.assert_close(got.feats, want.feats, rtol=0, atol=1e-5)
+        plain = project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM)
+        assert plain.cell.numel() < want.cell.numel()
+
+
 def test_half_resolution_features_use_scaled_intrinsics() -> None:
     """test that features at half resolution land where their block centre's ray hits the floor."""
     intr = Intrinsics.from_hfov(32, 24, 90.0)

@@ -1,6 +1,7 @@
 """The training recipe: its pieces, and the whole of it on tiny generated tours."""
 
 import numpy as np
+import pytest
 import torch
 
 from models.train import _class_weights
@@ -147,6 +148,43 @@ def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
     assert feats.shape[:2] == (4, enc.config.feat_dim) and d1.shape == (4, 1, 120, 160)
     assert main(["train", "--data", str(tmp_path / "data"), "--out", str(out), "--stage",
                  "encoder", "--encoder-height"]) == 0  # fmt: skip
+
+
+def test_the_features_projected_finer_from_the_memory_stage_on(tmp_path) -> None:
+    """test that `emqa train --feat-upsample 4` writes the factor into the trained encoder's
+    config (its tensors unchanged) and the record, that the memory stage then builds its
+    memories from the finer projection (more cells of a window observed than at 2), and
+    that the CLI refuses a factor the projection does not take."""
+    from models.data import load_house
+    from models.encoder import RGBDEncoder
+    from models.memory import SceneMemoryModel
+    from models.pipeline import PipelineConfig
+    from models.train import _build_memory, _short_tours, _window_inputs, train
+    from service.cli import main
+
+    _tiny_data(tmp_path, 30, 20)
+    out, said = tmp_path / "w", []
+    record = train(tmp_path / "data", out, ["encoder"], {"encoder": 0.01}, said.append)
+    assert RGBDEncoder.from_checkpoint(out / "encoder.safetensors").config.feat_upsample == 2
+    before = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").state_dict()
+    record = train(tmp_path / "data", out, ["memory"], {"memory": 0.01}, said.append,
+                   feat_upsample=4)  # fmt: skip
+    enc = RGBDEncoder.from_checkpoint(out / "encoder.safetensors")
+    assert enc.config.feat_upsample == 4 and record["encoder"]["feat_upsample"] == 4
+    assert record["memory"]["feat_upsample"] == 4 and any("4x" in line for line in said)
+    assert all(torch.equal(v, before[k]) for k, v in enc.state_dict().items())
+    house = load_house(tmp_path / "data/train/t.mcap", observed=False)
+    t = _short_tours(house, np.random.default_rng(0), 1, length=4, size=60)[0]
+    feats, depth, c2w, _ = _window_inputs(house, t, enc.eval())
+    assert feats.shape[-2:] == (30, 40) and depth.shape[-2:] == (120, 160)
+    model, pcfg = SceneMemoryModel.from_checkpoint(out / "memory.safetensors"), PipelineConfig()
+    with torch.no_grad():
+        seen = [_build_memory(model, feats, depth, c2w, house, t, pcfg, up)[0].observed.sum()
+                for up in (2, 4)]  # fmt: skip
+    assert seen[1] > seen[0] > 0
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(tmp_path / "data"), "--out", str(out), "--stage", "memory",
+              "--feat-upsample", "3"])  # fmt: skip
 
 
 def _assert_only_the_decoder_moved(before, after) -> None:
