@@ -165,9 +165,12 @@ def upsampled_at(feats: torch.Tensor, factor: int, pixel: torch.Tensor) -> torch
     y0, y1, ly = taps(rest // big_w, h)
     x0, x1, lx = taps(rest % big_w, w)
     base = frame * (h * w)
-    top = flat[base + y0 * w + x0] * (1 - lx) + flat[base + y0 * w + x1] * lx
-    bottom = flat[base + y1 * w + x0] * (1 - lx) + flat[base + y1 * w + x1] * lx
-    return top * (1 - ly) + bottom * ly
+
+    def rows(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return flat.index_select(0, base + y * w + x)  # (N, C)
+
+    top = torch.lerp(rows(y0, x0), rows(y0, x1), lx)  # lerp: half the passes of (1-t)a + tb
+    return top.lerp_(torch.lerp(rows(y1, x0), rows(y1, x1), lx), ly)
 
 
 def project(
