@@ -187,7 +187,7 @@ class _ChunkStitcher:
         self.heads, self.geom, self.steps, self.timer = heads, geom, steps, timer
         n_q = next(iter(heads.values()))[1].shape[0] if heads else 0
         self.maps = {m: torch.zeros(n_q, geom.rows, geom.cols) for m in heads}  # (Q, R, Cc)
-        self.feats: list[torch.Tensor] = []  # (b, C, h, w) batches of the open chunk, as read
+        self.feats: list[torch.Tensor] = []  # (b, C, h, w) batches of the open chunk (2x)
         self.c2w: list[torch.Tensor] = []  # (b, 4, 4)
 
     def add(self, feats: torch.Tensor, c2w: torch.Tensor) -> None:

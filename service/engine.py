@@ -33,10 +33,15 @@ _TINY_LINGUNET_WIDTH = 8
 
 
 def _fingerprint(pipeline: Pipeline) -> str:
-    """12 hex digits of sha256 over the pipeline config and every weight."""
+    """12 hex digits of sha256 over the pipeline config, every module's config and every
+    weight (an encoder whose features project at another resolution, ``feat_upsample``, has
+    the same weights but makes other memories)."""
     h = hashlib.sha256(json.dumps(dataclasses.asdict(pipeline.cfg), sort_keys=True).encode())
     for module in (pipeline.encoder, pipeline.memory_model, pipeline.lingunet,
                    pipeline.question_encoder):  # fmt: skip
+        cfg = getattr(module, "config", None)
+        if dataclasses.is_dataclass(cfg):
+            h.update(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode())
         for name, t in module.state_dict().items():
             h.update(name.encode())
             h.update(t.detach().cpu().contiguous().numpy().tobytes())
