@@ -209,13 +209,12 @@ class RGBDEncoder(nn.Module, Checkpointable):
             logits = F.interpolate(logits, size=out_size, mode="bilinear", align_corners=False)
         return logits, self.upsample_feats(feats) if upsample else feats
 
-    def upsample_feats(self, feats: torch.Tensor, factor: int | None = None) -> torch.Tensor:
-        """The network's features (B, C, h, w) enlarged bilinearly by ``factor`` (default
-        ``feat_upsample``)."""
-        factor = self.config.feat_upsample if factor is None else factor
-        if factor == 1:
+    def upsample_feats(self, feats: torch.Tensor) -> torch.Tensor:
+        """The network's features (B, C, h, w) enlarged bilinearly by ``feat_upsample``."""
+        f = self.config.feat_upsample
+        if f == 1:
             return feats
-        return F.interpolate(feats, scale_factor=factor, mode="bilinear", align_corners=False)
+        return F.interpolate(feats, scale_factor=f, mode="bilinear", align_corners=False)
 
     def depth_input(
         self, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor | np.ndarray

@@ -310,20 +310,19 @@ class Pipeline:
 
     def encode(
         self, rgb: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics | None = None,
-        c2w: torch.Tensor | None = None, upsample: bool = True,
+        c2w: torch.Tensor | None = None,
     ) -> torch.Tensor:  # fmt: skip
         """rgb (B, 3, H, W) in [0, 1], depth_m (B, 1, H, W) -> feats (B, feat_dim, h, w).
-        ``intr`` and ``c2w`` (B, 4, 4): needed by an encoder with the height input.
-        ``upsample`` False: the network's features, before the encoder's ``feat_upsample``
-        (`project` with ``feat_upsample`` interpolates the winning pixels only)."""
-        return self.segment_and_encode(rgb, depth_m, intr, c2w, upsample)[1]
+        ``intr`` and ``c2w`` (B, 4, 4): needed by an encoder with the height input."""
+        return self.segment_and_encode(rgb, depth_m, intr, c2w)[1]
 
     def segment_and_encode(
         self, rgb: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics | None = None,
         c2w: torch.Tensor | None = None, upsample: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
         """The encoder's (seg_logits (B, 13, H, W), feats (B, feat_dim, h, w)), float32,
-        on the fast or the reference path (`encode`'s arguments)."""
+        on the fast or the reference path (`encode`'s arguments); ``upsample`` False: the
+        features before the encoder's ``feat_upsample`` (`encode_for_memory`)."""
         if self.encoder.config.height_input:
             if intr is None or c2w is None:
                 raise ValueError("this encoder reads each pixel's height: pass intr and c2w")
