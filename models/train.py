@@ -86,6 +86,9 @@ CONTEXT_WIDTHS = (32, 64, 96)
 CONTEXT_EXTRA_WINDOWS = ((800, 512),)
 # the memories' height gate (`PipelineConfig.height_gate_m`), written into pipeline.json
 HEIGHT_GATE_M = 0.05
+# the instance timing passes over instances the head doubts (`PipelineConfig.instance_min_mass`,
+# chosen on six whole val tours in session 15), written into pipeline.json by the qa stage
+INSTANCE_MIN_MASS = 0.1
 
 
 class _Stage:
@@ -817,7 +820,8 @@ def train_qa(
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     model = SceneMemoryModel.from_checkpoint(out / "memory.safetensors").eval()
-    pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M, semantic_input=semantic_input)
+    pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M, semantic_input=semantic_input,
+                          instance_min_mass=INSTANCE_MIN_MASS)  # fmt: skip
     files = tour_files(data / "train")[:houses_for_cache]
     cache: list = []
     long_cache: list = []

@@ -76,6 +76,8 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert record["qa"]["val"]["ours+temporal"]["threshold"] in (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
     pipe = Pipeline.from_dir(out)
     assert pipe.cfg.answer_threshold == record["qa"]["val"]["ours+temporal"]["threshold"]
+    # the answer-time settings the shipped weights use, not the config's defaults
+    assert pipe.cfg.height_gate_m == 0.05 and pipe.cfg.instance_min_mass == 0.1
     assert pipe.lingunet.config.out_stride == 2 and pipe.encoder.config.input_scale == 0.5
     models = load_models(out)
     assert not models.skipped and set(models.thresholds) == {"Ours+temporal", "Ours", "LangOnly"}
