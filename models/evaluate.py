@@ -165,9 +165,7 @@ def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.T
     """`Pipeline.update_memory` for one encoder batch, keeping the encoder's outputs:
     (seg_logits (B, K, H, W), feats (B, feat_dim, h, w) as `Pipeline.encode_for_memory`)."""
     logits, feats = pipe.encode_for_memory(frames)
-    up = pipe.feat_upsample
-    pipe._grow_for(state, feats, frames, up)
-    proj = pipe.project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom, up)
+    proj = pipe.grow_and_project(state, feats, frames)
     pipe.memory_model.step(state, proj, pipe.cfg.memory_quant, pipe.cfg.height_gate_m)
     return logits, feats
 

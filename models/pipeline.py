@@ -29,10 +29,9 @@ from models.memory import GROW_BLOCK_CELLS, MemoryConfig, SceneMemory, SceneMemo
 from models.projection import (
     MAX_ABOVE_CAMERA_M,
     Projection,
-    downsample_depth,
     frame_points,
+    lift,
     project,
-    valid_extent,
 )
 from models.question import (
     QuestionEncoder,
@@ -338,25 +337,23 @@ class Pipeline:
         feats = feats.float().contiguous() if upsample else feats.float()
         return logits.float().contiguous(), feats
 
-    def project(
-        self, feats: torch.Tensor, depth_m: torch.Tensor, intr: Intrinsics, c2w: torch.Tensor,
-        geom: MapGeometry, feat_upsample: int = 1,
-    ) -> Projection:  # fmt: skip
-        """`models.projection.project` with this pipeline's depth limits."""
-        return project(feats, depth_m, intr, c2w, geom, self.cfg.max_depth_m,
-                       self.cfg.max_above_camera_m, feat_upsample)  # fmt: skip
-
-    def _grow_for(
-        self, state: SceneMemory, feats: torch.Tensor, frames: Frames, feat_upsample: int = 1
-    ) -> None:
-        h, w = (feat_upsample * n for n in feats.shape[-2:])
-        depth = downsample_depth(frames.depth_m, h, w)  # (B, 1, h, w) as project samples it
-        ext = valid_extent(depth, frames.intr.scaled(w, h), frames.c2w, self.cfg.max_depth_m,
-                           self.cfg.max_above_camera_m)  # fmt: skip
+    def grow_and_project(
+        self, state: SceneMemory, feats: torch.Tensor, frames: Frames
+    ) -> Projection:
+        """Grow ``state``'s map to hold every point of ``frames`` that `project` keeps, then
+        project ``feats`` (the encoder's, at its ``feat_upsample``) onto it: the frames are
+        lifted to the world once for both."""
+        up = self.feat_upsample  # feats (b, C, h, w) stand for (b, C, up*h, up*w)
+        h, w = (up * n for n in feats.shape[-2:])
+        lifted = lift(frames.depth_m, frames.intr, frames.c2w, h, w, self.cfg.max_depth_m,
+                      self.cfg.max_above_camera_m)  # fmt: skip
+        ext = lifted.extent()
         if ext is not None:
             m = state.geom.cell_m  # one cell of margin against rounding at the edges
             state.grow_to_include(ext[0] - m, ext[1] - m, ext[2] + m, ext[3] + m,
                                   self.cfg.grow_block_cells)  # fmt: skip
+        return project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom,
+                       self.cfg.max_depth_m, self.cfg.max_above_camera_m, up, lifted)  # fmt: skip
 
     @torch.no_grad()
     def update_memory(self, state: SceneMemory, frames: Frames) -> SceneMemory:
@@ -364,9 +361,7 @@ class Pipeline:
         for lo in range(0, len(frames), self.cfg.encode_batch):
             part = frames.slice(lo, lo + self.cfg.encode_batch)
             feats = self.encode_for_memory(part)[1]
-            up = self.feat_upsample  # feats (b, C, h, w) stand for (b, C, up*h, up*w)
-            self._grow_for(state, feats, part, up)
-            proj = self.project(feats, part.depth_m, part.intr, part.c2w, state.geom, up)
+            proj = self.grow_and_project(state, feats, part)
             self.memory_model.step(state, proj, self.cfg.memory_quant, self.cfg.height_gate_m)
         return state
 

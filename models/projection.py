@@ -28,9 +28,11 @@ from storage.conventions import Intrinsics, MapGeometry
 
 __all__ = [
     "MAX_ABOVE_CAMERA_M",
+    "Lifted",
     "Projection",
     "downsample_depth",
     "frame_points",
+    "lift",
     "project",
     "upsampled_at",
     "valid_extent",
@@ -125,6 +127,46 @@ def _valid(
     return ok & (pts[..., 2] <= cam_z[:, None] + max_above_camera_m)
 
 
+@dataclass(frozen=True)
+class Lifted:
+    """A batch of frames' pixels at the projection's resolution (h, w), in the world: what
+    `project` bins. pts: (B, h*w, 3) float64 world points, pixels in row-major order; ok:
+    (B, h*w) bool, the points kept (valid depth, within range, not too far above the camera)."""
+
+    pts: torch.Tensor
+    ok: torch.Tensor
+    h: int
+    w: int
+
+    def extent(self) -> tuple[float, float, float, float] | None:
+        """World ``(xmin, ymin, xmax, ymax)`` of the kept points, or None if there are none:
+        what a map must hold for `project` to drop no point as out of the map."""
+        if not bool(self.ok.any()):
+            return None
+        xy = self.pts[..., :2][self.ok]  # (n, 2)
+        lo, hi = xy.min(0).values.tolist(), xy.max(0).values.tolist()
+        return lo[0], lo[1], hi[0], hi[1]
+
+
+def lift(
+    depth_m: torch.Tensor,
+    intr: Intrinsics,
+    c2w: torch.Tensor | np.ndarray,
+    h: int,
+    w: int,
+    max_depth_m: float | None = None,
+    max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
+) -> Lifted:
+    """The pixels of a (h, w) projection in the world. depth_m: (B, 1, H, W) metres at the
+    full resolution ``intr`` describes, H, W integer multiples of h, w (sampled down with
+    `downsample_depth`); c2w: (B, 4, 4) or (4, 4) camera-to-world."""
+    depth = downsample_depth(depth_m, h, w)  # (B, 1, h, w)
+    intr_f = intr if (intr.width, intr.height) == (w, h) else intr.scaled(w, h)
+    c2w_t = torch.as_tensor(c2w, dtype=torch.float64, device=depth_m.device)
+    pts = frame_points(depth, intr_f, c2w_t)  # (B, h*w, 3)
+    return Lifted(pts, _valid(depth, pts, c2w_t, max_depth_m, max_above_camera_m), h, w)
+
+
 def valid_extent(
     depth_m: torch.Tensor,
     intr: Intrinsics,
@@ -134,13 +176,8 @@ def valid_extent(
 ) -> tuple[float, float, float, float] | None:
     """World ``(xmin, ymin, xmax, ymax)`` of the points `project` would keep in an unbounded map,
     or None if there are none. depth_m: (B, 1, h, w) at ``intr``'s resolution; c2w (B, 4, 4)."""
-    pts = frame_points(depth_m, intr, c2w)  # (B, h*w, 3)
-    ok = _valid(depth_m, pts, c2w, max_depth_m, max_above_camera_m)
-    if not bool(ok.any()):
-        return None
-    xy = pts[..., :2][ok]  # (n, 2)
-    lo, hi = xy.min(0).values.tolist(), xy.max(0).values.tolist()
-    return lo[0], lo[1], hi[0], hi[1]
+    h, w = depth_m.shape[-2:]
+    return lift(depth_m, intr, c2w, h, w, max_depth_m, max_above_camera_m).extent()
 
 
 def upsampled_at(feats: torch.Tensor, factor: int, pixel: torch.Tensor) -> torch.Tensor:
@@ -182,25 +219,28 @@ def project(
     max_depth_m: float | None = None,
     max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
     feat_upsample: int = 1,
+    lifted: Lifted | None = None,
 ) -> Projection:
     """Project a batch of feature maps onto the map's cells, highest point winning per cell.
 
     feats: (B, C, h, w), standing for their bilinear upsampling by ``feat_upsample`` (the
     module's docstring); depth_m: (B, 1, H, W) metres at the full resolution ``intr``
     describes, H, W integer multiples of the projection's ``feat_upsample * (h, w)`` (sampled
-    down with `downsample_depth`); c2w: (B, 4, 4) or (4, 4) camera-to-world. Returns a
-    `Projection` sorted by (frame, cell).
+    down with `downsample_depth`); c2w: (B, 4, 4) or (4, 4) camera-to-world. ``lifted``: the
+    same frames' `lift` at the projection's resolution, when already made (the map was grown
+    to its extent), else made here. Returns a `Projection` sorted by (frame, cell).
     """
     b, h0, w0 = feats.shape[0], *feats.shape[-2:]
     h, w = feat_upsample * h0, feat_upsample * w0
-    depth = downsample_depth(depth_m, h, w)  # (B, 1, h, w)
-    intr_f = intr if (intr.width, intr.height) == (w, h) else intr.scaled(w, h)
-    c2w_t = torch.as_tensor(c2w, dtype=torch.float64, device=feats.device)
-    pts = frame_points(depth, intr_f, c2w_t)  # (B, h*w, 3)
-    ok = _valid(depth, pts, c2w_t, max_depth_m, max_above_camera_m)  # (B, h*w)
+    if lifted is None:
+        lifted = lift(depth_m, intr, c2w, h, w, max_depth_m, max_above_camera_m)
+    elif (lifted.h, lifted.w) != (h, w) or lifted.pts.shape[0] != b:
+        raise ValueError(f"lifted {lifted.pts.shape[0]} frames at {lifted.w}x{lifted.h}, "
+                         f"the projection is of {b} at {w}x{h}")  # fmt: skip
+    pts, ok = lifted.pts, lifted.ok  # (B, h*w, 3), (B, h*w)
     col = torch.floor((pts[..., 0] - geom.origin_x) / geom.cell_m)
     row = torch.floor((pts[..., 1] - geom.origin_y) / geom.cell_m)
-    ok &= (row >= 0) & (row < geom.rows) & (col >= 0) & (col < geom.cols)
+    ok = ok & (row >= 0) & (row < geom.rows) & (col >= 0) & (col < geom.cols)
     n_cells = geom.rows * geom.cols
     flat_cell = row.clamp(0, geom.rows - 1).long() * geom.cols + col.clamp(0, geom.cols - 1).long()
     frame_ix, pix = ok.nonzero(as_tuple=True)  # (n,) each: kept points, sorted by (frame, pixel)

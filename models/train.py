@@ -324,19 +324,29 @@ def train_encoder(
     input_scale: float = 0.5,
     recolour: float = 0.0,
     height_input: bool = False,
+    init: Path | None = None,
 ) -> dict:
     """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows);
-    ``recolour``: `recolour_categories`' probability (0: off, as the shipped encoder);
-    ``height_input``: `EncoderConfig.height_input` (off in the shipped encoder)."""
+    ``recolour``: `recolour_categories`' probability (the shipped encoder: 0.5);
+    ``height_input``: `EncoderConfig.height_input` (on in the shipped encoder); ``init``: an
+    encoder checkpoint to start from (a fine-tune: its configuration, ``height_input``
+    included, and its weights), else a new network."""
     st = _Stage("encoder", out, minutes, say)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    # 240x320 frames run at 120x160 with the whole view as context; features at stride 2 of
-    # that, enlarged bilinearly to 120x160 for the projection
-    cfg = EncoderConfig(
-        input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input
-    )
-    model = RGBDEncoder(cfg).train()
+    if init is not None:
+        model = RGBDEncoder.from_checkpoint(init).train()
+        if model.config.height_input != height_input:
+            raise ValueError(f"{init} was trained with height_input {model.config.height_input}"
+                             f", the stage was asked for {height_input}")  # fmt: skip
+        say(f"encoder: starting from {init}")
+    else:
+        # 240x320 frames run at 120x160 with the whole view as context; features at stride 2
+        # of that, enlarged bilinearly to 120x160 for the projection
+        cfg = EncoderConfig(
+            input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input
+        )
+        model = RGBDEncoder(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     mods = {"model": model, "opt": opt}
     st.resume(mods)
@@ -390,6 +400,8 @@ def train_encoder(
         "final_loss": float(np.mean(losses[-50:])) if losses else None,
         "recolour": recolour,
         "height_input": height_input,
+        "lr": lr,
+        "init": None if init is None else str(init),
     }
 
 
@@ -1039,10 +1051,14 @@ def train(
     encoder_recolour: float = 0.0,
     encoder_height: bool = False,
     feat_upsample: int | None = None,
+    encoder_init: str | Path | None = None,
+    encoder_lr: float = 2e-3,
 ) -> dict:
     """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
     ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
     from noisy poses (the paper's retraining study); the labels stay exact.
+    ``encoder_init`` (an encoder checkpoint): the encoder stage fine-tunes it, at the peak
+    learning rate ``encoder_lr``, instead of training a new one.
     ``feat_upsample`` (None: the encoder's own, 2 for a new one): the encoder's features are
     projected at this many times the network's resolution (4: the frame's full 320x240),
     written into ``encoder.safetensors``'s config before the later stages (the encoder's
@@ -1078,7 +1094,9 @@ def train(
         t0 = time.time()
         extra = {"pose_noise": pose_noise}
         if stage == "encoder":
-            extra = {"recolour": encoder_recolour, "height_input": encoder_height}
+            init = None if encoder_init is None else Path(encoder_init)
+            extra = {"recolour": encoder_recolour, "height_input": encoder_height,
+                     "lr": encoder_lr, "init": init}  # fmt: skip
         result = fns[stage](data, out, minutes[stage], say, **extra)
         if stage != "encoder":
             result["pose_noise"] = pose_noise

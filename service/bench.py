@@ -106,9 +106,7 @@ def ingest_in_process(
             t1 = time.perf_counter()
             feats = pipe.encode_for_memory(f)[1]
             t2 = time.perf_counter()
-            up = pipe.feat_upsample  # as `Pipeline.update_memory`
-            pipe._grow_for(state, feats, f, up)
-            proj = pipe.project(feats, f.depth_m, f.intr, f.c2w, state.geom, up)
+            proj = pipe.grow_and_project(state, feats, f)  # as `Pipeline.update_memory`
             t3 = time.perf_counter()
             new = pipe.memory_model.update(
                 state.features, proj, quant, state.observed, state.top_mm, pipe.cfg.height_gate_m

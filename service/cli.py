@@ -161,6 +161,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         sys.stderr.write(f"emqa: error: --encoder-recolour is a probability in [0, 1], not "
                          f"{args.encoder_recolour}\n")  # fmt: skip
         return 2
+    if args.encoder_init is not None and not Path(args.encoder_init).is_file():
+        sys.stderr.write(f"emqa: error: --encoder-init {args.encoder_init}: no such file\n")
+        return 2
+    if not args.encoder_lr > 0:
+        sys.stderr.write(f"emqa: error: --encoder-lr must be positive, not {args.encoder_lr}\n")
+        return 2
     stages = list(STAGES) if args.stage == "all" else [args.stage]
     minutes = {
         "encoder": args.encoder_minutes,
@@ -179,7 +185,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                    pose_noise=str(PoseNoise.parse(args.pose_noise)),
                    encoder_recolour=args.encoder_recolour,
                    encoder_height=args.encoder_height,
-                   feat_upsample=args.feat_upsample)  # fmt: skip
+                   feat_upsample=args.feat_upsample, encoder_init=args.encoder_init,
+                   encoder_lr=args.encoder_lr)  # fmt: skip
     print(json.dumps(record))
     return 0
 
@@ -583,13 +590,27 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="probability that a category seen in a training frame gets a random colour of "
-        "its own (default 0: the shipped encoder's recipe)",
+        "its own (default 0; the shipped encoder's recipe: 0.5)",
     )
     tr.add_argument(
         "--encoder-height",
         action="store_true",
-        help="the encoder also reads each pixel's height above the camera (off in the shipped "
+        help="the encoder also reads each pixel's height above the camera (on in the shipped "
         "encoder)",
+    )
+    tr.add_argument(
+        "--encoder-init",
+        default=None,
+        metavar="ENCODER.safetensors",
+        help="fine-tune this encoder (its configuration and weights) instead of training a "
+        "new one; with --encoder-height exactly when it reads heights",
+    )
+    tr.add_argument(
+        "--encoder-lr",
+        type=float,
+        default=2e-3,
+        help="the encoder stage's peak learning rate (cosine decay over its minutes; default "
+        "2e-3, a new encoder's)",
     )
     tr.add_argument(
         "--feat-upsample",

@@ -3,9 +3,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
-from models.projection import downsample_depth, project
+from models.projection import downsample_depth, lift, project, valid_extent
 from storage.conventions import Intrinsics, MapGeometry, backproject
 from tests.models._model_helpers import camera_pose, random_frames
 
@@ -107,6 +108,27 @@ def test_coarse_features_project_as_their_upsampled_map() -> None:
         torch.testing.assert_close(got.feats, want.feats, rtol=0, atol=1e-5)
         plain = project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM)
         assert plain.cell.numel() < want.cell.numel()
+
+
+def test_frames_lifted_once_project_as_lifted_inside() -> None:
+    """test that a projection handed the frames' `lift` (as the pipeline makes it once, to grow
+    the map and to project) equals one that lifts them itself, that the lift's extent is
+    `valid_extent`'s, and that a lift of other frames or another resolution is refused."""
+    fr = random_frames(3, seed=4, h=48, w=64)
+    coarse = torch.randn(3, 6, 12, 16)
+    lifted = lift(fr.depth_m, fr.intr, fr.c2w, 24, 32, max_depth_m=6.0)
+    want = project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM, 6.0, feat_upsample=2)
+    got = project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM, 6.0, feat_upsample=2, lifted=lifted)
+    for name in ("frame", "cell", "pixel", "height_m", "feats"):
+        assert torch.equal(getattr(got, name), getattr(want, name)), name
+    half = torch.nn.functional.max_pool2d(-fr.depth_m, 2).neg()  # any (B, 1, 24, 32) depth
+    assert lift(half, fr.intr.scaled(32, 24), fr.c2w, 24, 32).extent() == valid_extent(
+        half, fr.intr.scaled(32, 24), fr.c2w
+    )
+    other = lift(fr.depth_m[:2], fr.intr, fr.c2w[:2], 24, 32)
+    for wrong in (lift(fr.depth_m, fr.intr, fr.c2w, 48, 64), other):
+        with pytest.raises(ValueError, match="lifted"):
+            project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM, feat_upsample=2, lifted=wrong)
 
 
 def test_half_resolution_features_use_scaled_intrinsics() -> None:

@@ -150,6 +150,21 @@ def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
     assert feats.shape[:2] == (4, enc.config.feat_dim) and d1.shape == (4, 1, 120, 160)
     assert main(["train", "--data", str(tmp_path / "data"), "--out", str(out), "--stage",
                  "encoder", "--encoder-height"]) == 0  # fmt: skip
+    # a fine-tune starts from the encoder it is given, and refuses one read otherwise
+    init = out / "encoder.safetensors"
+    record = train(tmp_path / "data", tmp_path / "ft", ["encoder"], {"encoder": 0.01}, [].append,
+                   encoder_height=True, encoder_init=init, encoder_lr=1e-7)  # fmt: skip
+    assert record["encoder"]["init"] == str(init) and record["encoder"]["lr"] == 1e-7
+    assert record["encoder"]["steps"] >= 1
+    tuned = RGBDEncoder.from_checkpoint(tmp_path / "ft/encoder.safetensors").state_dict()
+    for k, v in enc.state_dict().items():
+        if v.is_floating_point() and "running" not in k:
+            assert torch.allclose(tuned[k], v, atol=1e-4), k
+    with pytest.raises(ValueError, match="height_input"):
+        train(tmp_path / "data", tmp_path / "ft2", ["encoder"], {"encoder": 0.01}, [].append,
+              encoder_init=init)  # fmt: skip
+    assert main(["train", "--data", "nowhere", "--encoder-init", str(tmp_path / "none")]) == 2
+    assert main(["train", "--data", "nowhere", "--encoder-lr", "0"]) == 2
 
 
 def test_the_features_projected_finer_from_the_memory_stage_on(tmp_path) -> None:
