@@ -35,7 +35,6 @@ __all__ = [
     "lift",
     "project",
     "upsampled_at",
-    "valid_extent",
 ]
 
 MAX_ABOVE_CAMERA_M = 0.5
@@ -165,19 +164,6 @@ def lift(
     c2w_t = torch.as_tensor(c2w, dtype=torch.float64, device=depth_m.device)
     pts = frame_points(depth, intr_f, c2w_t)  # (B, h*w, 3)
     return Lifted(pts, _valid(depth, pts, c2w_t, max_depth_m, max_above_camera_m), h, w)
-
-
-def valid_extent(
-    depth_m: torch.Tensor,
-    intr: Intrinsics,
-    c2w: torch.Tensor,
-    max_depth_m: float | None = None,
-    max_above_camera_m: float = MAX_ABOVE_CAMERA_M,
-) -> tuple[float, float, float, float] | None:
-    """World ``(xmin, ymin, xmax, ymax)`` of the points `project` would keep in an unbounded map,
-    or None if there are none. depth_m: (B, 1, h, w) at ``intr``'s resolution; c2w (B, 4, 4)."""
-    h, w = depth_m.shape[-2:]
-    return lift(depth_m, intr, c2w, h, w, max_depth_m, max_above_camera_m).extent()
 
 
 def upsampled_at(feats: torch.Tensor, factor: int, pixel: torch.Tensor) -> torch.Tensor:

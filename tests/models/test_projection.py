@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.projection import downsample_depth, lift, project, valid_extent
+from models.projection import downsample_depth, lift, project
 from storage.conventions import Intrinsics, MapGeometry, backproject
 from tests.models._model_helpers import camera_pose, random_frames
 
@@ -112,8 +112,8 @@ def test_coarse_features_project_as_their_upsampled_map() -> None:
 
 def test_frames_lifted_once_project_as_lifted_inside() -> None:
     """test that a projection handed the frames' `lift` (as the pipeline makes it once, to grow
-    the map and to project) equals one that lifts them itself, that the lift's extent is
-    `valid_extent`'s, and that a lift of other frames or another resolution is refused."""
+    the map and to project) equals one that lifts them itself, that the lift's extent holds
+    every cell it fills, and that a lift of other frames or another resolution is refused."""
     fr = random_frames(3, seed=4, h=48, w=64)
     coarse = torch.randn(3, 6, 12, 16)
     lifted = lift(fr.depth_m, fr.intr, fr.c2w, 24, 32, max_depth_m=6.0)
@@ -121,10 +121,12 @@ def test_frames_lifted_once_project_as_lifted_inside() -> None:
     got = project(coarse, fr.depth_m, fr.intr, fr.c2w, GEOM, 6.0, feat_upsample=2, lifted=lifted)
     for name in ("frame", "cell", "pixel", "height_m", "feats"):
         assert torch.equal(getattr(got, name), getattr(want, name)), name
-    half = torch.nn.functional.max_pool2d(-fr.depth_m, 2).neg()  # any (B, 1, 24, 32) depth
-    assert lift(half, fr.intr.scaled(32, 24), fr.c2w, 24, 32).extent() == valid_extent(
-        half, fr.intr.scaled(32, 24), fr.c2w
-    )
+    x0, y0, x1, y1 = lifted.extent()
+    rows, cols = got.cell // GEOM.cols, got.cell % GEOM.cols  # each filled cell's corner
+    assert (GEOM.origin_x + cols * GEOM.cell_m >= x0 - GEOM.cell_m).all()
+    assert (GEOM.origin_x + cols * GEOM.cell_m <= x1).all()
+    assert (GEOM.origin_y + rows * GEOM.cell_m >= y0 - GEOM.cell_m).all()
+    assert (GEOM.origin_y + rows * GEOM.cell_m <= y1).all()
     other = lift(fr.depth_m[:2], fr.intr, fr.c2w[:2], 24, 32)
     for wrong in (lift(fr.depth_m, fr.intr, fr.c2w, 48, 64), other):
         with pytest.raises(ValueError, match="lifted"):
