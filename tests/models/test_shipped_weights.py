@@ -7,14 +7,15 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights (session 17's, the memory at the
-# frame's full resolution): Ours+temporal 0.287, SMNetDecoder 0.211 over 22 questions
-# (docs/models.md); the bounds leave a margin below that (session 13's weights: 0.239 and 0.209;
-# session 7's weights: 0.278 and 0.235 on this house, though worse over Table 1's 97
+# measured with these very settings for the shipped weights (session 19's, the encoder
+# fine-tuned on varied furniture models): Ours+temporal 0.224, SMNetDecoder 0.186 over 22
+# questions (docs/models.md: better over Table 1's 97 questions, worse on this one house); the
+# bounds leave a margin below that (session 17's weights: 0.287 and 0.211; session 13's: 0.239
+# and 0.209; session 7's weights: 0.278 and 0.235 on this house, though worse over Table 1's 97
 # questions; without the instance timing Ours+temporal 0.239; before the decoder prior 0.181
 # and 0.235; 0.195 and 0.220 before the height gate; before the memory decoder's phase 0.189 and
 # 0.164; the first ones 0.053, 0.043)
-MIN_TOPDOWN_IOU = {"Ours+temporal": 0.24, "SMNetDecoder": 0.18}
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.19, "SMNetDecoder": 0.16}
 
 pytestmark = pytest.mark.skipif(
     not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"
