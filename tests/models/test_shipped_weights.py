@@ -8,14 +8,16 @@ from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
 # measured with these very settings for the shipped weights (session 19's, the encoder
-# fine-tuned on varied furniture models): Ours+temporal 0.224, SMNetDecoder 0.186 over 22
-# questions (docs/models.md: better over Table 1's 97 questions, worse on this one house); the
-# bounds leave a margin below that (session 17's weights: 0.287 and 0.211; session 13's: 0.239
+# fine-tuned on varied furniture models): Ours+temporal 0.283, SMNetDecoder 0.240 over the 39
+# questions of test houses 1000 and 1001 (since session 20; house 1000 alone, 22 questions:
+# 0.224 and 0.186, better over Table 1's 97 questions, worse on this one house, so a second
+# house makes the bound less of a one-house sample); the bounds leave a margin below that.
+# House 1000 alone before: session 17's weights 0.287 and 0.211; session 13's: 0.239
 # and 0.209; session 7's weights: 0.278 and 0.235 on this house, though worse over Table 1's 97
 # questions; without the instance timing Ours+temporal 0.239; before the decoder prior 0.181
 # and 0.235; 0.195 and 0.220 before the height gate; before the memory decoder's phase 0.189 and
 # 0.164; the first ones 0.053, 0.043)
-MIN_TOPDOWN_IOU = {"Ours+temporal": 0.19, "SMNetDecoder": 0.16}
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.24, "SMNetDecoder": 0.20}
 
 pytestmark = pytest.mark.skipif(
     not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"
@@ -25,12 +27,12 @@ pytestmark = pytest.mark.skipif(
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     cache = tmp_path_factory.mktemp("heldout")
-    tours = tour_files("test", 1, 1000, cache, max_frames=300)
+    tours = tour_files("test", 2, 1000, cache, max_frames=300)
     return evaluate(tours, WEIGHTS, methods=["Ours+temporal", "SMNetDecoder"])
 
 
 @pytest.mark.parametrize("method", sorted(MIN_TOPDOWN_IOU))
 def test_shipped_weights_reach_the_stated_iou(result, method):
-    """test that the shipped weights reach the stated top-down IoU on a held-out house."""
+    """test that the shipped weights reach the stated top-down IoU on two held-out houses."""
     got = result["methods"][method]["topdown"]["iou"]
     assert got >= MIN_TOPDOWN_IOU[method], (method, got)
