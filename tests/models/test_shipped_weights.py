@@ -7,17 +7,17 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights (session 19's, the encoder
-# fine-tuned on varied furniture models): Ours+temporal 0.283, SMNetDecoder 0.240 over the 39
-# questions of test houses 1000 and 1001 (since session 20; house 1000 alone, 22 questions:
-# 0.224 and 0.186, better over Table 1's 97 questions, worse on this one house, so a second
-# house makes the bound less of a one-house sample); the bounds leave a margin below that.
+# measured with these very settings for the shipped weights (session 20's, the encoder
+# fine-tuned longer on more varied houses): Ours+temporal 0.297, SMNetDecoder 0.269 over the 39
+# questions of test houses 1000 and 1001 (two houses since session 20: session 19's weights
+# gave 0.283 and 0.240 here, and 0.224 and 0.186 on house 1000 alone, better over Table 1's 97
+# questions but worse on that one house); the bounds leave a margin below that.
 # House 1000 alone before: session 17's weights 0.287 and 0.211; session 13's: 0.239
 # and 0.209; session 7's weights: 0.278 and 0.235 on this house, though worse over Table 1's 97
 # questions; without the instance timing Ours+temporal 0.239; before the decoder prior 0.181
 # and 0.235; 0.195 and 0.220 before the height gate; before the memory decoder's phase 0.189 and
 # 0.164; the first ones 0.053, 0.043)
-MIN_TOPDOWN_IOU = {"Ours+temporal": 0.24, "SMNetDecoder": 0.20}
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.26, "SMNetDecoder": 0.23}
 
 pytestmark = pytest.mark.skipif(
     not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"
