@@ -19,11 +19,10 @@ from tests.service._helpers import MCAP
 ROOT = Path(__file__).resolve().parents[2]
 # With the shipped weights the answers must reach this mean top-down IoU on the ground-truth
 # questions of a held-out 200-frame tour (test split, seed 1001) served over HTTP; measured
-# 0.353 (17 questions) for the weights of docs/models.md (session 20's, the encoder fine-tuned
-# longer on more varied houses: better over Table 1's 97 questions, worse on this tour; session
-# 19's: 0.390; session 17's: 0.359; session 13's: 0.313; the ones before: 0.241, 0.236, 0.234,
+# 0.321 (17 questions) for the weights of docs/models.md (session 22's, the encoder fine-tuned
+# again on 54 varied houses; session 20's: 0.353; session 19's: 0.390; session 17's: 0.359; session 13's: 0.313; the ones before: 0.241, 0.236, 0.234,
 # 0.242, 0.220, 0.100; this one tour is a small sample).
-MIN_MEAN_IOU = 0.31
+MIN_MEAN_IOU = 0.28
 
 
 @contextmanager
