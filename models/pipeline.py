@@ -140,6 +140,10 @@ class PipelineConfig:
     # the threshold of egocentric answers (the top-down probabilities at it carried into the
     # frames); None: ``answer_threshold``. Picked by `emqa calibrate` on val egocentric answers
     egocentric_threshold: float | None = None
+    # test-time mirroring: the encoder also reads each frame mirrored left to right, and its
+    # logits and features are the mean of the two (the second mirrored back); twice the
+    # encoder's cost a frame (`Pipeline.segment_and_encode`)
+    encoder_flip: bool = False
 
     @property
     def egocentric_answer_threshold(self) -> float:
@@ -326,16 +330,23 @@ class Pipeline:
             if intr is None or c2w is None:
                 raise ValueError("this encoder reads each pixel's height: pass intr and c2w")
             depth_m = self.encoder.depth_input(depth_m, intr, c2w)
+        n = rgb.shape[0]
+        if self.cfg.encoder_flip:  # the mirrored frames in the same batch (height included)
+            rgb, depth_m = torch.cat([rgb, rgb.flip(-1)]), torch.cat([depth_m, depth_m.flip(-1)])
         if not self.fast:
-            return self.encoder(rgb, depth_m, upsample)
-        cl = torch.channels_last
-        with self._autocast():
-            logits, feats = self.encoder(
-                rgb.contiguous(memory_format=cl), depth_m.contiguous(memory_format=cl), upsample
-            )
-        # not upsampled, the channels-last features go to `project`'s HWC gather as they are
-        feats = feats.float().contiguous() if upsample else feats.float()
-        return logits.float().contiguous(), feats
+            logits, feats = self.encoder(rgb, depth_m, upsample)
+        else:
+            cl = torch.channels_last
+            rgb, depth_m = rgb.contiguous(memory_format=cl), depth_m.contiguous(memory_format=cl)
+            with self._autocast():
+                logits, feats = self.encoder(rgb, depth_m, upsample)
+            logits = logits.float()
+            # not upsampled, channels-last features go to `project`'s HWC gather as they are
+            feats = feats.float().contiguous() if upsample else feats.float()
+        if self.cfg.encoder_flip:
+            logits = (logits[:n] + logits[n:].flip(-1)) / 2
+            feats = (feats[:n] + feats[n:].flip(-1)) / 2
+        return logits.contiguous() if self.fast else logits, feats
 
     def grow_and_project(
         self, state: SceneMemory, feats: torch.Tensor, frames: Frames

@@ -89,6 +89,10 @@ HEIGHT_GATE_M = 0.05
 # the instance timing passes over instances the head doubts (`PipelineConfig.instance_min_mass`,
 # chosen on six whole val tours in session 15), written into pipeline.json by the qa stage
 INSTANCE_MIN_MASS = 0.1
+# the encoder also reads each frame mirrored at ingest (`PipelineConfig.encoder_flip`, chosen on
+# ten whole val tours in session 23; training reads the frames as they are), written into
+# pipeline.json by the qa stage
+ENCODER_FLIP = True
 
 
 class _Stage:
@@ -832,8 +836,12 @@ def train_qa(
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     model = SceneMemoryModel.from_checkpoint(out / "memory.safetensors").eval()
-    pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M, semantic_input=semantic_input,
-                          instance_min_mass=INSTANCE_MIN_MASS)  # fmt: skip
+    pcfg = PipelineConfig(
+        height_gate_m=HEIGHT_GATE_M,
+        semantic_input=semantic_input,
+        instance_min_mass=INSTANCE_MIN_MASS,
+        encoder_flip=ENCODER_FLIP,
+    )
     files = tour_files(data / "train")[:houses_for_cache]
     cache: list = []
     long_cache: list = []

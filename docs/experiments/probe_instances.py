@@ -111,8 +111,8 @@ def candidates(weights: str, tours: list[str]) -> list[dict]:
                 return mask_scores(to_grid(pred[None], *grids)[0] & gobs, truth, gobs).iou
 
             lab, sizes, first, last = instance_times(mask, bits, t.shift, t.n_frames)
-            q = {"tour": ing.label, "type": kind.value, "none": iou(None), "n_frames": int(t.n_frames),
-                 "cands": []}  # fmt: skip
+            q = {"tour": ing.label, "type": kind.value, "none": iou(None),
+                 "n_frames": int(t.n_frames), "cands": []}  # fmt: skip
             for j in np.nonzero(sizes >= 50)[0]:
                 on = lab == j + 1
                 cells = np.nonzero(on.reshape(-1))[0]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.pipeline import OutputSpace, Pipeline
+from models.pipeline import Frames, OutputSpace, Pipeline
 from storage.conventions import Intrinsics, MapGeometry
 from tests.models._model_helpers import camera_pose, random_frames, tiny_pipeline
 
@@ -339,3 +339,26 @@ def test_bf16_counts_as_native_only_where_the_cpu_flags_say_so(tmp_path, monkeyp
     assert check(xeon) is True
     monkeypatch.setenv("EMQA_BF16", "0")
     assert check(xeon.replace("avx512vl", "amx_bf16")) is False
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_encoder_flip_is_the_mean_of_a_frame_and_its_mirror(fast: bool) -> None:
+    """test that with ``encoder_flip`` the encoder's logits and features are the mean of the
+    frame's and its mirror's (mirrored back), so that a mirrored frame gives mirrored outputs."""
+    from dataclasses import replace
+
+    pipe = tiny_pipeline().set_fast(fast)
+    flipped = Pipeline(pipe.encoder, pipe.memory_model, pipe.lingunet, pipe.question_encoder,
+                       replace(pipe.cfg, encoder_flip=True)).set_fast(fast)  # fmt: skip
+    fr = random_frames(2, seed=4)
+    mirror = Frames(fr.rgb.flip(-1), fr.depth_m.flip(-1), fr.c2w, fr.intr)
+    plain = pipe.encode_for_memory(fr)
+    plain_m = pipe.encode_for_memory(mirror)
+    logits, feats = flipped.encode_for_memory(fr)
+    tol = {"atol": 1e-5, "rtol": 1e-4}
+    assert torch.allclose(logits, (plain[0] + plain_m[0].flip(-1)) / 2, **tol)
+    assert torch.allclose(feats, (plain[1] + plain_m[1].flip(-1)) / 2, **tol)
+    logits_m, feats_m = flipped.encode_for_memory(mirror)
+    assert torch.allclose(logits_m, logits.flip(-1), **tol)
+    assert torch.allclose(feats_m, feats.flip(-1), **tol)
+    assert not torch.allclose(feats, plain[1], **tol)  # the mirror changed something

@@ -7,9 +7,10 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights (session 22's, the encoder
-# fine-tuned again on 54 varied houses): Ours+temporal 0.311, SMNetDecoder 0.274 over the 39
-# questions of test houses 1000 and 1001 (session 20's weights 0.297 and 0.269; two houses
+# measured with these very settings for the shipped weights (session 23's: session 22's with
+# the encoder's test-time mirroring): Ours+temporal 0.320, SMNetDecoder 0.274 over the 39
+# questions of test houses 1000 and 1001 (session 22's weights 0.311 and 0.274, session 20's
+# 0.297 and 0.269; two houses
 # since session 20: session 19's weights
 # gave 0.283 and 0.240 here, and 0.224 and 0.186 on house 1000 alone, better over Table 1's 97
 # questions but worse on that one house); the bounds leave a margin below that.
