@@ -346,7 +346,7 @@ class Pipeline:
         if self.cfg.encoder_flip:
             logits = (logits[:n] + logits[n:].flip(-1)) / 2
             feats = (feats[:n] + feats[n:].flip(-1)) / 2
-        return logits.contiguous() if self.fast else logits, feats
+        return logits.contiguous(), feats
 
     def grow_and_project(
         self, state: SceneMemory, feats: torch.Tensor, frames: Frames

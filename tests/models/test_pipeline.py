@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -132,8 +133,6 @@ def test_the_fast_path_in_fp32_answers_exactly_as_the_whole_map(last_row: int, s
     the memory decoder's context branch (its reach is the whole map: the box must still
     decode as the whole map does), and with its height input (the floor found on the whole
     map)."""
-    from dataclasses import replace
-
     from models.lingunet import LingUNet
     from models.memory import SceneMemory, SceneMemoryModel
     from models.temporal import TemporalState
@@ -200,8 +199,6 @@ def test_both_paths_weigh_the_instances_by_the_same_answers(monkeypatch) -> None
     the reference path (whole map) give the timing the same untimed answers: on a memory of
     stripes, each decoded category has several instances seen at different times, the filter
     changes the answers, and both paths change them alike."""
-    from dataclasses import replace
-
     from models.lingunet import LingUNet
     from models.memory import SceneMemory
     from models.temporal import TemporalState
@@ -245,8 +242,6 @@ def test_the_timing_weighs_instances_by_the_answers_it_is_given() -> None:
     """test that `Pipeline.timing_logits` passes over a table the answers doubt for a "last"
     question when ``instance_min_mass`` is set (the earlier, well-answered table keeps its
     logit and the doubted one is not chosen), and chooses by time alone without it."""
-    from dataclasses import replace
-
     from models.temporal import TemporalState
     from storage.conventions import category_id
 
@@ -345,8 +340,6 @@ def test_bf16_counts_as_native_only_where_the_cpu_flags_say_so(tmp_path, monkeyp
 def test_encoder_flip_is_the_mean_of_a_frame_and_its_mirror(fast: bool) -> None:
     """test that with ``encoder_flip`` the encoder's logits and features are the mean of the
     frame's and its mirror's (mirrored back), so that a mirrored frame gives mirrored outputs."""
-    from dataclasses import replace
-
     pipe = tiny_pipeline().set_fast(fast)
     flipped = Pipeline(pipe.encoder, pipe.memory_model, pipe.lingunet, pipe.question_encoder,
                        replace(pipe.cfg, encoder_flip=True)).set_fast(fast)  # fmt: skip
