@@ -165,8 +165,7 @@ def _ingest(pipe: Pipeline, state: SceneMemory, frames: Frames) -> tuple[torch.T
     """`Pipeline.update_memory` for one encoder batch, keeping the encoder's outputs:
     (seg_logits (B, K, H, W), feats (B, feat_dim, h, w) as `Pipeline.encode_for_memory`)."""
     logits, feats = pipe.encode_for_memory(frames)
-    proj = pipe.grow_and_project(state, feats, frames)
-    pipe.memory_model.step(state, proj, pipe.cfg.memory_quant, pipe.cfg.height_gate_m)
+    pipe.add_encoded(state, frames, logits, feats)
     return logits, feats
 
 
@@ -539,8 +538,19 @@ def _topdown_outputs(
             models.ingest.memory_model.decoder_input(state), observed
         )
     )
-    log_odds = functools.cache(lambda: decoder_prior_logits(decoded()))  # (K, R, Cc)
     labels = functools.cache(lambda: decoded()[0].argmax(0) * observed)  # (R, Cc), 0 unobserved
+
+    @functools.cache
+    def head_map(weight: float) -> torch.Tensor:
+        """(1, K, R, Cc) the map a head with this ``evidence_weight`` answers from
+        (`Pipeline.answer_map`; the decoder's, computed once, when the memory has no evidence)."""
+        if weight <= 0 or state.evidence is None:
+            return decoded()
+        ev = state.evidence_probs()
+        return ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
+
+    log_odds = functools.cache(lambda w: decoder_prior_logits(head_map(w)))  # (K, R, Cc)
+    head_labels = functools.cache(lambda w: head_map(w)[0].argmax(0) * observed)  # (R, Cc)
     if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:
         with timer.time("shared"):
             temporal(N_SEGMENTS)
@@ -557,9 +567,10 @@ def _topdown_outputs(
                                    for i in range(0, len(texts), 8)])  # fmt: skip
                 out[m] = _Output(probs, threshold=thr, ego_threshold=ego)
             elif m in (Method.OURS, Method.OURS_TEMPORAL):
-                prior = head.answer_priors(log_odds(), texts)  # None without a decoder prior
-                timing = (functools.partial(head.timing_logits, state, texts, labels(), None)
-                          if head.uses_timing else None)  # fmt: skip
+                w = head.cfg.evidence_weight
+                prior = head.answer_priors(log_odds(w), texts)  # None without a decoder prior
+                timing = (functools.partial(head.timing_logits, state, texts, head_labels(w),
+                                            None) if head.uses_timing else None)  # fmt: skip
                 probs = _answer_probs(
                     head.lingunet,
                     _map_input(head, state, temporal),

@@ -16,6 +16,13 @@ on the shape of what surrounds it over a metre or more (a bed's rectangle, a sof
 and an optional height input (`MemoryConfig.height_input`): the decoder also reads each observed
 cell's highest point above the floor (`SceneMemory.height_map`), which tells a bed (about 0.5 m)
 from a table (0.75 m) or a counter (0.9 m) whatever the piece looks like.
+
+A memory may also keep **class evidence** (`SceneMemory.evidence`): per cell, the sum of the
+encoder's class probabilities at the pixels that won the cell, frame after frame, on a grid of
+1 / `EVIDENCE_SCALE`, restarted when a higher surface is seen and deaf to points under the
+height gate (`SceneMemoryModel.update`). Its normalised rows (`SceneMemory.evidence_probs`) are a
+top-down semantic map that needs no learning: every view of a cell votes, where the decoder
+reads what the GRU kept.
 """
 
 from __future__ import annotations
@@ -35,13 +42,33 @@ from models.projection import Projection
 from models.temporal import N_SEGMENTS, TemporalState
 from storage.conventions import CELL_M, NUM_CLASSES, MapGeometry
 
-__all__ = ["GROW_BLOCK_CELLS", "ContextBranch", "MemoryConfig", "SceneMemory", "SceneMemoryModel"]
+__all__ = [
+    "EVIDENCE_SCALE",
+    "GROW_BLOCK_CELLS",
+    "ContextBranch",
+    "MemoryConfig",
+    "SceneMemory",
+    "SceneMemoryModel",
+    "quantise_probs",
+]
 
 GROW_BLOCK_CELLS = 50  # 1 m at 0.02 m cells
 # the floor is the most common top height of the observed cells, binned this finely
 FLOOR_BIN_MM = 20
 # heights above the floor, in metres, are clipped to this range for the decoder
 HEIGHT_RANGE_M = (-0.5, 2.5)
+# class evidence: probabilities are added as integers in 1/255ths; a cell whose largest sum
+# would pass EVIDENCE_MAX has all its sums halved (an older view then counts half), so the sums
+# fit 16 bits on disk and every update is exact integer arithmetic (a reloaded memory answers
+# bit-identically)
+EVIDENCE_SCALE = 255
+EVIDENCE_MAX = 65535
+
+
+def quantise_probs(logits: torch.Tensor) -> torch.Tensor:
+    """(N, K) class logits -> (N, K) int32 softmax probabilities in 1 / `EVIDENCE_SCALE`ths
+    (what `SceneMemoryModel.update` adds to a cell's evidence)."""
+    return torch.round(torch.softmax(logits.float(), 1) * EVIDENCE_SCALE).to(torch.int32)
 
 
 def _regrid(x: torch.Tensor, old: MapGeometry, new: MapGeometry, r0: int, c0: int) -> torch.Tensor:
@@ -50,6 +77,33 @@ def _regrid(x: torch.Tensor, old: MapGeometry, new: MapGeometry, r0: int, c0: in
     out = x.new_zeros((new.rows, new.cols, *x.shape[1:]))  # (R, C, ...)
     out[r0 : r0 + old.rows, c0 : c0 + old.cols] = x.reshape(old.rows, old.cols, *x.shape[1:])
     return out.reshape(new.rows * new.cols, *x.shape[1:])  # (R*C, ...) flat cells
+
+
+def _add_evidence(
+    evidence: torch.Tensor,
+    cells: torch.Tensor,
+    probs: torch.Tensor,
+    height_mm: torch.Tensor,
+    top_mm: torch.Tensor,
+    seen: torch.Tensor,
+    gate_mm: int | None,
+) -> None:
+    """One frame's points into the class evidence (`SceneMemoryModel.update`): cells (n,)
+    distinct, probs (n, K) int32, height_mm their heights, top_mm / seen the cells' highest
+    point and observed flag before this frame."""
+    if gate_mm is None:
+        restart, add = ~seen, seen
+    else:
+        restart = ~seen | (height_mm > top_mm + gate_mm)
+        add = ~restart & (height_mm >= top_mm - gate_mm)
+    evidence[cells[restart]] = probs[restart]
+    if bool(add.any()):
+        c = cells[add]
+        total = evidence[c] + probs[add]
+        full = total.amax(1) > EVIDENCE_MAX
+        if bool(full.any()):
+            total[full] = torch.div(total[full], 2, rounding_mode="floor")
+        evidence[c] = total
 
 
 def _grown_axis(lo_cell: int, hi_cell: int, n: int, block: int) -> tuple[int, int]:
@@ -78,6 +132,9 @@ class SceneMemory:
     # (rows*cols,) int32: the highest point seen in each observed cell, in millimetres (the
     # height gate's reference, `SceneMemoryModel.step`); meaningless where never observed
     top_mm: torch.Tensor | None = None
+    # (rows*cols, num_classes) int32 or None: each cell's class evidence (module docstring),
+    # kept by memories made with it (`create(..., evidence_classes=K)`); zero where never seen
+    evidence: torch.Tensor | None = None
     # what the heads derive from this memory, keyed by its version (`Pipeline.answer_many`)
     cache: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -88,16 +145,22 @@ class SceneMemory:
         geom: MapGeometry | None = None,
         n_bins: int = 256,
         device: str | torch.device = "cpu",
+        evidence_classes: int = 0,
     ) -> SceneMemory:
-        """An empty memory; without ``geom`` a 0 x 0 map on the lattice of world (0, 0)."""
+        """An empty memory; without ``geom`` a 0 x 0 map on the lattice of world (0, 0);
+        ``evidence_classes`` > 0: it keeps that many classes' evidence."""
         geom = geom or MapGeometry(0.0, 0.0, CELL_M, 0, 0)
         n = geom.rows * geom.cols
+        evidence = None
+        if evidence_classes:
+            evidence = torch.zeros(n, evidence_classes, dtype=torch.int32, device=device)
         return cls(
             geom,
             torch.zeros(n, mem_dim, device=device),
             torch.zeros(n, dtype=torch.bool, device=device),
             TemporalState.empty(n, n_bins, device),
             torch.zeros(n, dtype=torch.int32, device=device),
+            evidence,
         )
 
     def __post_init__(self) -> None:
@@ -107,12 +170,13 @@ class SceneMemory:
             )
 
     def copy(self) -> SceneMemory:
-        """An independent copy of the state (features, observed cells, time bins and the
-        height gate's tops); the derived ``cache`` starts empty."""
+        """An independent copy of the state (features, observed cells, time bins, the
+        height gate's tops and the class evidence); the derived ``cache`` starts empty."""
         t = self.temporal
+        ev = None if self.evidence is None else self.evidence.clone()
         return SceneMemory(self.geom, self.features.clone(), self.observed.clone(),
                            TemporalState(t.bits.clone(), t.shift, t.n_frames),
-                           self.top_mm.clone())  # fmt: skip
+                           self.top_mm.clone(), ev)  # fmt: skip
 
     @property
     def n_frames(self) -> int:
@@ -151,6 +215,8 @@ class SceneMemory:
         self.observed = _regrid(self.observed, old, new, -r0, -c0)
         self.temporal.bits = _regrid(self.temporal.bits, old, new, -r0, -c0)
         self.top_mm = _regrid(self.top_mm, old, new, -r0, -c0)
+        if self.evidence is not None:
+            self.evidence = _regrid(self.evidence, old, new, -r0, -c0)
         self.geom = new
         return True
 
@@ -184,6 +250,19 @@ class SceneMemory:
     def observed_map(self) -> torch.Tensor:
         """(rows, cols) bool."""
         return self.observed.reshape(self.geom.rows, self.geom.cols)  # (R, Cc)
+
+    def evidence_probs(self, box: tuple[int, int, int, int] | None = None) -> torch.Tensor:
+        """(1, K, rows, cols) float32 the class evidence normalised per cell (each observed
+        cell's rows sum to 1; zero where never observed); ``box = (r0, r1, c0, c1)``: those
+        rows and columns only. Raises ValueError for a memory without evidence."""
+        if self.evidence is None:
+            raise ValueError("this memory keeps no class evidence")
+        g = self.geom
+        r0, r1, c0, c1 = box or (0, g.rows, 0, g.cols)
+        ev = self.evidence.reshape(g.rows, g.cols, -1)[r0:r1, c0:c1].to(torch.float32)
+        total = ev.sum(-1, keepdim=True)
+        p = torch.where(total > 0, ev / total.clamp_min(1.0), 0.0)
+        return p.permute(2, 0, 1).unsqueeze(0)  # (1, K, R, Cc)
 
     def floor_mm(self) -> int:
         """The floor's height in world millimetres: the most common highest point of the
@@ -222,8 +301,10 @@ class SceneMemory:
             "temporal_bits": self.temporal.bits.cpu()[obs].contiguous(),
             "top_mm": self.top_mm.cpu()[obs].contiguous(),
         }
+        if self.evidence is not None:  # sums never pass EVIDENCE_MAX: 16 bits, exactly
+            tensors["evidence"] = self.evidence.cpu()[obs].to(torch.uint16).contiguous()
         meta = {
-            "format": "sparse-3",
+            "format": "sparse-3" if self.evidence is None else "sparse-4",
             "geom": json.dumps(self.geom.to_dict()),
             "temporal_shift": str(self.temporal.shift),
             "n_frames": str(self.temporal.n_frames),
@@ -250,7 +331,7 @@ class SceneMemory:
         t = load_file(str(path))
         geom = MapGeometry(**json.loads(meta["geom"]))
         shift, n_frames = int(meta["temporal_shift"]), int(meta["n_frames"])
-        if meta.get("format") not in ("sparse-2", "sparse-3"):  # the first: dense tensors
+        if meta.get("format") not in ("sparse-2", "sparse-3", "sparse-4"):  # the first: dense
             temporal = TemporalState(t["temporal_bits"].to(device), shift, n_frames)
             return cls(geom, t["features"].to(device), t["observed"].to(device), temporal)
         n = geom.rows * geom.cols
@@ -264,9 +345,15 @@ class SceneMemory:
         bits[observed] = t["temporal_bits"]
         temporal = TemporalState(bits.to(device), shift, n_frames)
         top = torch.zeros(n, dtype=torch.int32)
-        if "top_mm" in t:  # sparse-3
+        if "top_mm" in t:  # sparse-3 and after
             top[observed] = t["top_mm"]
-        return cls(geom, features.to(device), observed.to(device), temporal, top.to(device))
+        evidence = None
+        if "evidence" in t:  # sparse-4
+            evidence = torch.zeros(n, t["evidence"].shape[1], dtype=torch.int32)
+            evidence[observed] = t["evidence"].to(torch.int32)
+            evidence = evidence.to(device)
+        return cls(geom, features.to(device), observed.to(device), temporal, top.to(device),
+                   evidence)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -377,11 +464,25 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         return torch.cat([x, state.height_map(box)], dim=1)
 
     def step(
-        self, state: SceneMemory, proj: Projection, quant: int = 0, gate_m: float | None = None
+        self,
+        state: SceneMemory,
+        proj: Projection,
+        quant: int = 0,
+        gate_m: float | None = None,
+        probs: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """`update` ``state`` by ``proj`` and `SceneMemory.record` it: the one way frames enter
-        a memory. Returns the new features (differentiable when grad is enabled)."""
-        new = self.update(state.features, proj, quant, state.observed, state.top_mm, gate_m)
+        a memory. ``probs`` (N, K) int32: the winning pixels' `quantise_probs`, required by a
+        memory that keeps class evidence and refused by one that does not. Returns the new
+        features (differentiable when grad is enabled)."""
+        if (state.evidence is None) != (probs is None):
+            raise ValueError(
+                "a memory with class evidence needs the winners' probabilities"
+                if probs is None
+                else "this memory keeps no class evidence"
+            )
+        new = self.update(state.features, proj, quant, state.observed, state.top_mm, gate_m,
+                          state.evidence, probs)  # fmt: skip
         state.record(proj, new)
         return new
 
@@ -393,6 +494,8 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         observed: torch.Tensor | None = None,
         top_mm: torch.Tensor | None = None,
         gate_m: float | None = None,
+        evidence: torch.Tensor | None = None,
+        probs: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Run the GRU on each frame's observed cells in frame order.
 
@@ -406,10 +509,23 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         edge does not overwrite the table). Returns the new (n_cells, mem_dim) memory;
         unobserved cells unchanged. Out of place (differentiable) when grad is enabled, in
         place otherwise.
+
+        evidence (n_cells, K) int32, with ``probs`` (N, K) int32 (`quantise_probs` of the
+        winning pixels, ``proj``'s rows), and observed and top_mm: the class evidence, updated
+        in place frame by frame: a cell seen for the first time, or by a point more than
+        ``gate_m`` above the highest it has seen (a surface over what was seen before, which
+        the earlier views were of), starts again from the point's probabilities; one within
+        ``gate_m`` of its highest adds them; one lower (under the gate) is ignored, as the GRU
+        ignores it. Without ``gate_m`` every later point adds. A cell whose largest sum passes
+        `EVIDENCE_MAX` has its sums halved.
         """
         if (observed is None) != (top_mm is None) or (gate_m is not None and top_mm is None):
             raise ValueError("give the memory's observed mask and top_mm together (the height "
                              "gate needs both)")  # fmt: skip
+        if (evidence is None) != (probs is None) or (evidence is not None and top_mm is None):
+            raise ValueError("class evidence needs the winners' probabilities, the observed "
+                             "mask and top_mm")  # fmt: skip
+        gate_mm = None if gate_m is None else round(gate_m * 1000.0)
         bounds = proj.frame_bounds().tolist()
         inplace = not torch.is_grad_enabled()
         x_all = proj.feats.to(features.dtype)
@@ -426,8 +542,10 @@ class SceneMemoryModel(nn.Module, Checkpointable):
                 hm, old, was = height_mm[lo:hi], top_mm[cells], seen[cells]
                 top_mm[cells] = torch.where(was, torch.maximum(old, hm), hm)
                 seen[cells] = True
-                if gate_m is not None:
-                    keep = ~was | (hm >= old - round(gate_m * 1000.0))
+                if evidence is not None:
+                    _add_evidence(evidence, cells, probs[lo:hi], hm, old, was, gate_mm)
+                if gate_mm is not None:
+                    keep = ~was | (hm >= old - gate_mm)
                     if not bool(keep.all()):
                         cells, x = cells[keep], x[keep]
                         if cells.numel() == 0:

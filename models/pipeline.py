@@ -25,7 +25,13 @@ from models._checkpoint import config_from_dict
 from models.encoder import EncoderConfig, RGBDEncoder
 from models.instances import timing_penalty
 from models.lingunet import LingUNet, LingUNetConfig, decoder_prior_logits
-from models.memory import GROW_BLOCK_CELLS, MemoryConfig, SceneMemory, SceneMemoryModel
+from models.memory import (
+    GROW_BLOCK_CELLS,
+    MemoryConfig,
+    SceneMemory,
+    SceneMemoryModel,
+    quantise_probs,
+)
 from models.projection import (
     MAX_ABOVE_CAMERA_M,
     Projection,
@@ -144,6 +150,12 @@ class PipelineConfig:
     # logits and features are the mean of the two (the second mirrored back); twice the
     # encoder's cost a frame (`Pipeline.segment_and_encode`)
     encoder_flip: bool = False
+    # the class evidence's share in the top-down semantic map the answers read (the decoder
+    # prior's log-odds and the instance timing's instances): that map is
+    # (1 - w) * the memory decoder's + w * `SceneMemory.evidence_probs`. 0: the decoder's alone
+    # and memories keep no evidence; 1: the evidence alone, the decoder not run to answer.
+    # Memories made without evidence answer from the decoder's map whatever it is
+    evidence_weight: float = 0.0
 
     @property
     def egocentric_answer_threshold(self) -> float:
@@ -293,8 +305,9 @@ class Pipeline:
     def new_state(self, device: str | torch.device = "cpu") -> SceneMemory:
         """An empty tour memory (0 x 0 cells on the lattice of world (0, 0))."""
         geom = MapGeometry(0.0, 0.0, self.cfg.cell_m, 0, 0)
+        classes = self.memory_model.config.num_classes if self.cfg.evidence_weight > 0 else 0
         return SceneMemory.create(
-            self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins, device
+            self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins, device, classes
         )
 
     @property
@@ -371,10 +384,19 @@ class Pipeline:
         """Add frames to a tour's memory (in place; returned for chaining)."""
         for lo in range(0, len(frames), self.cfg.encode_batch):
             part = frames.slice(lo, lo + self.cfg.encode_batch)
-            feats = self.encode_for_memory(part)[1]
-            proj = self.grow_and_project(state, feats, part)
-            self.memory_model.step(state, proj, self.cfg.memory_quant, self.cfg.height_gate_m)
+            self.add_encoded(state, part, *self.encode_for_memory(part))
         return state
+
+    def add_encoded(
+        self, state: SceneMemory, frames: Frames, logits: torch.Tensor, feats: torch.Tensor
+    ) -> Projection:
+        """The memory's part of `update_memory` for frames already encoded
+        (`encode_for_memory`'s logits and features): grow, project, update the GRU states
+        and, for a memory that keeps it, the class evidence. Returns the projection."""
+        proj = self.grow_and_project(state, feats, frames)
+        probs = None if state.evidence is None else quantise_probs(proj.at_winners(logits))
+        self.memory_model.step(state, proj, self.cfg.memory_quant, self.cfg.height_gate_m, probs)
+        return proj
 
     def memory_input(
         self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
@@ -403,6 +425,21 @@ class Pipeline:
             obs = obs[box[0] : box[1], box[2] : box[3]]
         with self._autocast():
             return self.memory_model.class_probs(x, obs)
+
+    def answer_map(
+        self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
+    ) -> torch.Tensor:
+        """(1, num_classes, rows, cols) float32 the top-down semantic map the answers read
+        (``evidence_weight``'s blend of the decoder's `class_probs` and the memory's class
+        evidence; the decoder's alone for a memory without evidence), zero off the observed
+        cells; ``box`` as `memory_input`."""
+        w = self.cfg.evidence_weight
+        if w <= 0 or state.evidence is None:
+            return self.class_probs(state, box).float()
+        ev = state.evidence_probs(box)
+        if w >= 1:
+            return ev
+        return (1 - w) * self.class_probs(state, box).float() + w * ev
 
     def answer_priors(self, log_odds: torch.Tensor | None, questions: list[str]):
         """(Q, rows, cols) float32 each question's prior for a LingUNet with
@@ -476,11 +513,12 @@ class Pipeline:
         with self._autocast():
             enc = self.lingunet.encode(x)
         odds, labels = None, None
+        if self.lingunet.config.decoder_prior or self.uses_timing:
+            decoded = self.answer_map(state, box)
         if self.lingunet.config.decoder_prior:  # kept as the encoding (bf16: 26 MB at 1000^2)
-            odds = decoder_prior_logits(self.class_probs(state, box)).to(enc[0].dtype)
+            odds = decoder_prior_logits(decoded).to(enc[0].dtype)
         if self.uses_timing:  # the decoded map, 0 off the observed cells
-            probs = self.class_probs(state, box)[0] if odds is None else odds
-            labels = probs.argmax(0) * obs[box[0] : box[1], box[2] : box[3]]
+            labels = decoded[0].argmax(0) * obs[box[0] : box[1], box[2] : box[3]]
         value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float(), odds, labels)
         state.cache[slot] = (key, value)
         return value
@@ -508,7 +546,7 @@ class Pipeline:
         if not self.fast:  # the reference: the whole map, fp32, nothing kept
             odds = None
             if self.lingunet.config.decoder_prior or self.uses_timing:
-                decoded = self.class_probs(state)
+                decoded = self.answer_map(state)
             if self.lingunet.config.decoder_prior:
                 odds = decoder_prior_logits(decoded)
             prior = self.answer_priors(odds, questions)

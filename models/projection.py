@@ -47,7 +47,7 @@ class Projection:
     frame: (N,) int64 frame index within the batch; cell: (N,) int64 flat cell ``row*cols+col``;
     feats: (N, C) features of the winning pixels; height_m: (N,) float64 their world z;
     pixel: (N,) int64 flat index ``v*w+u`` of the winning pixel in the projection's image (the
-    features' resolution times ``feat_upsample``).
+    features' resolution times ``feat_upsample``), whose ``(h, w)`` is ``image_size``.
     """
 
     frame: torch.Tensor
@@ -56,11 +56,25 @@ class Projection:
     height_m: torch.Tensor
     pixel: torch.Tensor
     n_frames: int
+    image_size: tuple[int, int] = (0, 0)
 
     def for_frame(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(cells (n,), feats (n, C)) of frame ``i``."""
         lo, hi = self.frame_bounds()[i : i + 2].tolist()
         return self.cell[lo:hi], self.feats[lo:hi]
+
+    def at_winners(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) per-pixel values of the projected frames -> (N, C) their values at
+        each row's winning pixel (``pixel`` indexes the projection's image: ``image`` is
+        resized to it bilinearly if its size differs, as the encoder enlarges its logits).
+        """
+        b, c = image.shape[:2]
+        if b != self.n_frames:
+            raise ValueError(f"{b} images for a projection of {self.n_frames} frames")
+        if tuple(image.shape[-2:]) != self.image_size:
+            image = F.interpolate(image, size=self.image_size, mode="bilinear",
+                                  align_corners=False)  # fmt: skip
+        return image.reshape(b, c, -1)[self.frame, :, self.pixel]  # (N, C)
 
     def frame_bounds(self) -> torch.Tensor:
         """(n_frames + 1,) offsets: frame i's rows are ``[b[i], b[i+1])``."""
@@ -247,4 +261,5 @@ def project(
         height_m=pts.reshape(-1, 3)[win, 2],  # (N,)
         pixel=win % (h * w),
         n_frames=b,
+        image_size=(h, w),
     )

@@ -93,6 +93,11 @@ INSTANCE_MIN_MASS = 0.1
 # ten whole val tours in session 23; training reads the frames as they are), written into
 # pipeline.json by the qa stage
 ENCODER_FLIP = True
+# the answers read the memory decoder's map blended with the memory's class evidence, this
+# share to the evidence (`PipelineConfig.evidence_weight`, chosen on ten whole val tours in
+# session 24; the heads are trained on the decoder's map alone), written into pipeline.json by
+# the qa stage
+EVIDENCE_WEIGHT = 0.35
 
 
 class _Stage:
@@ -841,6 +846,7 @@ def train_qa(
         semantic_input=semantic_input,
         instance_min_mass=INSTANCE_MIN_MASS,
         encoder_flip=ENCODER_FLIP,
+        evidence_weight=EVIDENCE_WEIGHT,
     )
     files = tour_files(data / "train")[:houses_for_cache]
     cache: list = []

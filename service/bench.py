@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.memory import SceneMemory
+from models.memory import SceneMemory, quantise_probs
 from models.pipeline import Pipeline, native_bf16
 from models.temporal import TemporalState
 from service._local_server import local_server
@@ -104,13 +104,14 @@ def ingest_in_process(
             t0 = time.perf_counter()
             f = _frames(frames[lo : lo + batch])
             t1 = time.perf_counter()
-            feats = pipe.encode_for_memory(f)[1]
+            logits, feats = pipe.encode_for_memory(f)
             t2 = time.perf_counter()
-            proj = pipe.grow_and_project(state, feats, f)  # as `Pipeline.update_memory`
+            proj = pipe.grow_and_project(state, feats, f)  # as `Pipeline.add_encoded`
             t3 = time.perf_counter()
-            new = pipe.memory_model.update(
-                state.features, proj, quant, state.observed, state.top_mm, pipe.cfg.height_gate_m
-            )
+            probs = None if state.evidence is None else quantise_probs(proj.at_winners(logits))
+            new = pipe.memory_model.update(state.features, proj, quant, state.observed,
+                                           state.top_mm, pipe.cfg.height_gate_m, state.evidence,
+                                           probs)  # fmt: skip
             t4 = time.perf_counter()
             state.record(proj, new)
             t5 = time.perf_counter()
@@ -205,11 +206,12 @@ def ingest_http(
 
 def synthetic_memory(pipe: Pipeline, side: int, seed: int = 0) -> SceneMemory:
     """A side x side memory, an observed ellipse over ~60% of it, states on the int8 grid,
-    a 1,000-frame history in the time bins."""
+    a 1,000-frame history in the time bins, and class evidence when the pipeline keeps it."""
     rng = np.random.default_rng(seed)
     mem_dim = pipe.memory_model.config.mem_dim
+    classes = pipe.memory_model.config.num_classes if pipe.cfg.evidence_weight > 0 else 0
     state = SceneMemory.create(mem_dim, MapGeometry(0.0, 0.0, pipe.cfg.cell_m, side, side),
-                               pipe.cfg.temporal_bins)  # fmt: skip
+                               pipe.cfg.temporal_bins, evidence_classes=classes)  # fmt: skip
     r, c = np.mgrid[:side, :side]
     obs = ((r - side / 2) / (0.48 * side)) ** 2 + ((c - side / 2) / (0.42 * side)) ** 2 < 1
     obs_t = torch.from_numpy(obs.reshape(-1))
@@ -224,6 +226,10 @@ def synthetic_memory(pipe: Pipeline, side: int, seed: int = 0) -> SceneMemory:
     all_bits = torch.zeros(side * side, nbytes, dtype=torch.uint8)
     all_bits[obs_t] = packed
     state.temporal = TemporalState(all_bits, 2, 1000)
+    if state.evidence is not None:  # votes as a tour's: a few hundred, one class leading
+        votes = rng.integers(0, 40, (n, classes)).astype(np.int32)
+        votes[np.arange(n), rng.integers(0, classes, n)] += 300
+        state.evidence[obs_t] = torch.from_numpy(votes)
     return state
 
 

@@ -93,8 +93,9 @@ class MemoryEngine:
 
     @staticmethod
     def nbytes(state: SceneMemory) -> int:
-        parts = (state.features, state.observed, state.temporal.bits, state.top_mm)
-        return sum(x.numel() * x.element_size() for x in parts)
+        parts = (state.features, state.observed, state.temporal.bits, state.top_mm,
+                 state.evidence)  # fmt: skip
+        return sum(x.numel() * x.element_size() for x in parts if x is not None)
 
     def save(self, state: SceneMemory, path: Path) -> None:
         state.save(path, quant=self.pipeline.cfg.memory_quant)

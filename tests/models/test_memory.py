@@ -337,3 +337,105 @@ def test_context_branch_gradients_reach_every_parameter() -> None:
     for n, p in model.named_parameters():
         if not n.startswith("gru."):
             assert p.grad is not None and p.grad.abs().sum() > 0, n
+
+
+def _probs(rows: list[list[int]]) -> torch.Tensor:
+    """(N, 3) int32 hand-made quantised probabilities (three classes)."""
+    return torch.tensor(rows, dtype=torch.int32)
+
+
+@pytest.mark.parametrize("gate", [None, 0.05])
+def test_class_evidence_restarts_on_a_higher_surface_and_ignores_points_under_the_gate(
+    gate,
+) -> None:
+    """test the evidence's rule: a first sighting sets a cell's sums, a point within the gate
+    of the cell's highest adds its probabilities, one more than the gate above restarts the
+    sums (a table top seen over the floor seen before), one more than the gate below is
+    ignored (the floor under the table's edge); without the gate every later point adds."""
+    model = SceneMemoryModel(TINY_MEMORY)
+    state = SceneMemory.create(8, MapGeometry(0, 0, 0.02, 2, 3), evidence_classes=3)
+    with torch.no_grad():
+        model.step(state, _proj([([1, 2, 3], [0.0, 0.75, 0.75])]), gate_m=gate,
+                   probs=_probs([[255, 0, 0], [0, 255, 0], [0, 0, 255]]))  # fmt: skip
+        # cell 1: the table top over the floor; 2: the same surface again; 3: the floor under it
+        model.step(state, _proj([([1, 2, 3], [0.75, 0.78, 0.0])]), gate_m=gate,
+                   probs=_probs([[0, 200, 55], [10, 240, 5], [255, 0, 0]]))  # fmt: skip
+    ev = state.evidence.tolist()
+    assert ev[0] == ev[4] == ev[5] == [0, 0, 0]
+    assert ev[2] == [10, 495, 5]
+    if gate is None:
+        assert ev[1] == [255, 200, 55] and ev[3] == [255, 0, 255]
+    else:
+        assert ev[1] == [0, 200, 55] and ev[3] == [0, 0, 255]
+    p = state.evidence_probs()  # (1, 3, rows, cols), rows of observed cells sum to 1
+    assert p.shape == (1, 3, 2, 3)
+    sums = p[0].sum(0).reshape(-1)
+    assert torch.allclose(sums[1:4], torch.ones(3)) and sums[[0, 4, 5]].tolist() == [0, 0, 0]
+    assert torch.allclose(p[0, :, 0, 2], torch.tensor([10, 495, 5]) / 510.0)
+
+
+def test_class_evidence_is_halved_before_it_overflows_16_bits() -> None:
+    """test that a cell whose largest sum would pass 65535 has all its sums halved (floor), so
+    the file's 16-bit sums hold it exactly, and the proportions stay."""
+    from models.memory import EVIDENCE_MAX
+
+    model = SceneMemoryModel(TINY_MEMORY)
+    state = SceneMemory.create(8, MapGeometry(0, 0, 0.02, 1, 2), evidence_classes=3)
+    with torch.no_grad():
+        model.step(state, _proj([([0], [0.5])]), gate_m=0.05, probs=_probs([[255, 0, 0]]))
+        state.evidence[0] = torch.tensor([EVIDENCE_MAX - 100, 1001, 3], dtype=torch.int32)
+        model.step(state, _proj([([0], [0.5])]), gate_m=0.05, probs=_probs([[200, 50, 5]]))
+    assert state.evidence[0].tolist() == [(EVIDENCE_MAX + 100) // 2, 1051 // 2, 8 // 2]
+
+
+def test_a_memory_with_evidence_refuses_frames_without_probabilities() -> None:
+    """test that the evidence and the winners' probabilities go together: a memory that keeps
+    evidence refuses an update without them, one that keeps none refuses them."""
+    model = SceneMemoryModel(TINY_MEMORY)
+    with_ev = SceneMemory.create(8, MapGeometry(0, 0, 0.02, 1, 2), evidence_classes=3)
+    without = SceneMemory.create(8, MapGeometry(0, 0, 0.02, 1, 2))
+    with torch.no_grad(), pytest.raises(ValueError, match="needs the winners"):
+        model.step(with_ev, _proj([([0], [0.5])]))
+    with torch.no_grad(), pytest.raises(ValueError, match="keeps no class evidence"):
+        model.step(without, _proj([([0], [0.5])]), probs=_probs([[1, 2, 3]]))
+    with pytest.raises(ValueError, match="keeps no class evidence"):
+        without.evidence_probs()
+
+
+def test_the_evidence_of_a_whole_tour_equals_frame_by_frame_and_survives_a_reload(
+    tmp_path,
+) -> None:
+    """test that a pipeline with class evidence builds the same evidence from a tour in one
+    call and frame by frame, that its file (format sparse-4, 16-bit sums) reloads it exactly,
+    mid-tour, and goes on as the memory kept, that the map grows with it, and that a copy
+    holds its own evidence."""
+    from safetensors import safe_open
+
+    pipe = tiny_pipeline()
+    pipe.cfg = dataclasses.replace(pipe.cfg, height_gate_m=0.05, evidence_weight=0.5)
+    fr = random_frames(6, seed=5)
+    one = pipe.update_memory(pipe.new_state(), fr)
+    assert one.evidence is not None and one.evidence.shape == (one.observed.numel(), 13)
+    seen = one.evidence.sum(1) > 0
+    assert torch.equal(seen, one.observed)  # every observed cell has votes, no other does
+    steps = pipe.new_state()
+    for i in range(3):
+        pipe.update_memory(steps, fr.slice(i, i + 1))
+    copy = steps.copy()
+    path = tmp_path / "m.safetensors"
+    steps.save(path, quant=127)
+    with safe_open(str(path), framework="pt") as f:
+        assert f.metadata()["format"] == "sparse-4"
+        assert f.get_tensor("evidence").dtype == torch.uint16
+    back = SceneMemory.load(path)
+    assert torch.equal(back.evidence, steps.evidence)
+    for i in range(3, 6):
+        pipe.update_memory(steps, fr.slice(i, i + 1))
+        pipe.update_memory(back, fr.slice(i, i + 1))
+    assert torch.equal(one.evidence, steps.evidence) and torch.equal(steps.evidence, back.evidence)
+    assert not torch.equal(copy.evidence, steps.evidence)  # the copy did not follow
+    plain = tiny_pipeline()  # evidence_weight 0: no evidence kept, the file as before
+    state = plain.update_memory(plain.new_state(), fr.slice(0, 2))
+    assert state.evidence is None
+    state.save(path, quant=127)
+    assert SceneMemory.load(path).evidence is None

@@ -355,3 +355,51 @@ def test_encoder_flip_is_the_mean_of_a_frame_and_its_mirror(fast: bool) -> None:
     assert torch.allclose(logits_m, logits.flip(-1), **tol)
     assert torch.allclose(feats_m, feats.flip(-1), **tol)
     assert not torch.allclose(feats, plain[1], **tol)  # the mirror changed something
+
+
+@pytest.mark.parametrize("weight", [0.5, 1.0])
+def test_answers_read_the_blend_of_the_decoded_map_and_the_class_evidence(
+    weight: float, monkeypatch
+) -> None:
+    """test that with ``evidence_weight`` the map the answers read is the blend of the
+    decoder's probabilities and the memory's normalised class evidence, that the prior and the
+    timing's instances follow it on both paths alike (fp32: the same probabilities), that the
+    answers differ from the decoder's alone, and that a memory made without evidence answers
+    from the decoder's map."""
+    from models.lingunet import LingUNet
+
+    monkeypatch.setattr(Pipeline, "_autocast", lambda self: torch.autocast("cpu", enabled=False))
+    torch.manual_seed(4)
+    pipe = tiny_pipeline()
+    pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, decoder_prior=True))
+    pipe.lingunet.prior_mix.data = torch.tensor([1.0, 1.0, 8.0])  # answers about 0.5, not 0
+    for p in pipe.memory_model.decoder.parameters():
+        p.data.normal_(0, 0.3)
+    pipe.cfg = replace(pipe.cfg, height_gate_m=0.05, instance_timing=50.0, evidence_weight=weight)
+    fr = random_frames(4, seed=5)
+    state = pipe.update_memory(pipe.new_state(), fr)
+    dec, ev = pipe.class_probs(state), state.evidence_probs()
+    assert torch.allclose(pipe.answer_map(state), (1 - weight) * dec + weight * ev)
+    obs = state.observed_map()
+    assert torch.allclose(ev[0].sum(0)[obs], torch.ones(int(obs.sum())))
+    qs = ["where is my couch?", "where did you first see the bed?",
+          "where did you last see the table?"]  # fmt: skip
+    fast = pipe.answer_many(state, qs)
+    ref = pipe.set_fast(False).answer_many(state, qs)
+    assert torch.allclose(fast, ref, atol=1e-5), (fast - ref).abs().max()
+    assert 0.05 < float(ref[0][state.observed_map()].mean()) < 0.95
+    decoder_only = replace(pipe.cfg, evidence_weight=0.0)
+    pipe.cfg, blended_cfg = decoder_only, pipe.cfg
+    plain = pipe.answer_many(state, qs)
+    assert not torch.allclose(plain, ref, atol=1e-3)
+    pipe.cfg = blended_cfg
+    old = pipe.set_fast(True).update_memory(_without_evidence(pipe), fr)
+    assert old.evidence is None
+    assert torch.equal(pipe.answer_map(old), pipe.class_probs(old).float())
+
+
+def _without_evidence(pipe: Pipeline):
+    """An empty memory as a pipeline without class evidence makes it (an older memory)."""
+    from models.memory import SceneMemory
+
+    return SceneMemory.create(pipe.memory_model.config.mem_dim, None, pipe.cfg.temporal_bins)

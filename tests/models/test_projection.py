@@ -156,3 +156,32 @@ def test_downsample_depth_keeps_nearest_valid() -> None:
     """test that depth sampling takes each block's smallest valid depth and 0 for all-invalid."""
     d = torch.tensor([[[[0.0, 2.0, 0.0, 0.0], [3.0, 1.5, 0.0, 0.0]]]])  # (1, 1, 2, 4)
     assert downsample_depth(d, 1, 2).flatten().tolist() == [1.5, 0.0]
+
+
+def test_values_at_the_winners_are_the_winning_pixels_values() -> None:
+    """test that `Projection.at_winners` reads each row's winning pixel of its own frame, and
+    that an image of another size is resized bilinearly to the projection's first."""
+    import torch.nn.functional as F
+
+    from storage.conventions import Intrinsics, MapGeometry
+
+    torch.manual_seed(0)
+    intr = Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24)
+    depth = 1.0 + torch.rand(2, 1, 24, 32)
+    poses = [camera_pose((0.0, 0.0, 1.2), pitch=0.6),
+             camera_pose((0.05, 0.0, 1.2), yaw=0.3, pitch=0.6)]  # fmt: skip
+    c2w = torch.from_numpy(np.stack(poses))
+    geom = MapGeometry(-3.0, -3.0, 0.02, 300, 300)
+    feats = torch.rand(2, 4, 12, 16)
+    proj = project(feats, depth, intr, c2w, geom, feat_upsample=2)
+    assert proj.image_size == (24, 32) and len(proj.cell) > 100
+    img = torch.rand(2, 5, 24, 32)
+    got = proj.at_winners(img)
+    want = torch.stack([img[f, :, p // 32, p % 32] for f, p in
+                        zip(proj.frame.tolist(), proj.pixel.tolist(), strict=True)])  # fmt: skip
+    assert torch.equal(got, want)
+    small = torch.rand(2, 5, 12, 16)
+    big = F.interpolate(small, size=(24, 32), mode="bilinear", align_corners=False)
+    assert torch.equal(proj.at_winners(small), proj.at_winners(big))
+    with pytest.raises(ValueError, match="3 images"):
+        proj.at_winners(torch.rand(3, 5, 24, 32))

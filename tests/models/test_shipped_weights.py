@@ -7,10 +7,11 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights (session 23's: session 22's with
-# the encoder's test-time mirroring): Ours+temporal 0.320, SMNetDecoder 0.274 over the 39
-# questions of test houses 1000 and 1001 (session 22's weights 0.311 and 0.274, session 20's
-# 0.297 and 0.269; two houses
+# measured with these very settings for the shipped weights (session 24's: session 23's with
+# the answers reading the decoder's map blended with the class evidence): Ours+temporal 0.337,
+# SMNetDecoder 0.273 over the 39 questions of test houses 1000 and 1001 (session 23's weights,
+# with the encoder's test-time mirroring, 0.320 and 0.274; session 22's 0.311 and 0.274,
+# session 20's 0.297 and 0.269; two houses
 # since session 20: session 19's weights
 # gave 0.283 and 0.240 here, and 0.224 and 0.186 on house 1000 alone, better over Table 1's 97
 # questions but worse on that one house); the bounds leave a margin below that.
@@ -19,7 +20,7 @@ WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
 # questions; without the instance timing Ours+temporal 0.239; before the decoder prior 0.181
 # and 0.235; 0.195 and 0.220 before the height gate; before the memory decoder's phase 0.189 and
 # 0.164; the first ones 0.053, 0.043)
-MIN_TOPDOWN_IOU = {"Ours+temporal": 0.26, "SMNetDecoder": 0.23}
+MIN_TOPDOWN_IOU = {"Ours+temporal": 0.28, "SMNetDecoder": 0.23}
 
 pytestmark = pytest.mark.skipif(
     not (WEIGHTS / "pipeline.json").exists(), reason="no trained weights in weights/"

@@ -78,6 +78,7 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert pipe.cfg.answer_threshold == record["qa"]["val"]["ours+temporal"]["threshold"]
     # the answer-time settings the shipped weights use, not the config's defaults
     assert pipe.cfg.height_gate_m == 0.05 and pipe.cfg.instance_min_mass == 0.1
+    assert pipe.cfg.encoder_flip and pipe.cfg.evidence_weight == 0.35
     assert pipe.lingunet.config.out_stride == 2 and pipe.encoder.config.input_scale == 0.5
     models = load_models(out)
     assert not models.skipped and set(models.thresholds) == {"Ours+temporal", "Ours", "LangOnly"}

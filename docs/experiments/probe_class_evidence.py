@@ -1,0 +1,108 @@
+"""The memory decoder's map blended with the memory's class evidence, on whole tours.
+
+    python3 docs/experiments/probe_class_evidence.py WEIGHTS CACHE_DIR OUT.json TOUR.mcap ...
+
+Ingests each tour once as `emqa eval` does, with the memory keeping class evidence
+(`SceneMemory.evidence`: per cell the summed class probabilities of the pixels that won it;
+WEIGHTS' `evidence_weight` is set to 0.35 if it is 0, only so that the memory keeps it), keeps
+the ingested tour in CACHE_DIR (torch.save; delete it after a code change), then answers every
+question with Ours+temporal's head (its LingUNet, decoder prior and instance timing) on the map
+``(1 - w) * decoder + w * evidence`` for each evidence share w, and scores the decoded map's
+category cells (as SMNetDecoder answers) on the same maps. Prints and writes the mean top-down
+IoU in percent (all, spatial, first, last) of each (w, threshold); the head's own blend a, b, c
+as loaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import evaluate as E
+from models._evalmodels import Method, load_models
+from models.lingunet import decoder_prior_logits
+from models.metrics import mask_scores, to_grid
+from models.question import question_category_ids
+
+SHARES = (0.0, 0.25, 0.35, 0.5, 0.75, 1.0)
+THRESHOLDS = (0.25, 0.3, 0.35, 0.4, 0.45)
+METHODS = [Method.SMNET_DECODER, Method.OURS_TEMPORAL]
+
+
+def ingested(models, tour: Path, cache: Path):
+    path = cache / f"{tour.stem}.pt"
+    if path.exists():
+        return torch.load(path, weights_only=False)
+    t0 = time.perf_counter()
+    ing = E._ingest_tour(tour, models, METHODS, E.EvalConfig(), E._Timer())
+    ing.state.cache.clear()
+    torch.save(ing, path)
+    print(f"ingested {tour.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return ing
+
+
+@torch.no_grad()
+def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
+    cache = Path(cache_dir)
+    cache.mkdir(parents=True, exist_ok=True)
+    models = load_models(weights)
+    E._channels_last(models)
+    if models.ingest.cfg.evidence_weight <= 0:
+        models.ingest.cfg = dataclasses.replace(models.ingest.cfg, evidence_weight=0.35)
+    head = models.heads[Method.OURS_TEMPORAL]
+    b = float(head.lingunet.prior_mix[1])
+    scores: dict[str, list[float]] = {}
+    types: list[str] = []
+    for tour in map(Path, tours):
+        ing = ingested(models, tour, cache)
+        state, gt, texts = ing.state, ing.gt, ing.texts
+        types += [q["type"] for q in gt.questions]
+        seen = gt.observed_map.astype(bool)
+        truth = [np.isin(gt.instance_map, a) & seen for a in ing.answers]
+        obs = state.observed_map()
+        mm = models.ingest.memory_model
+        dec = mm.class_probs(mm.decoder_input(state), obs)  # (1, K, R, Cc)
+        ev = state.evidence_probs()
+        cats = question_category_ids(texts)
+        x = E._map_input(head, state, state.temporal_map)
+        q = ing.q_emb[Method.OURS_TEMPORAL]
+        zero = torch.zeros(len(texts), *obs.shape)
+        own = torch.cat([head.lingunet.answer_batch(x, q[i : i + 4], zero[i : i + 4])
+                         for i in range(0, len(q), 4)])  # fmt: skip  # a * own + c
+        for w in SHARES:
+            blend = (1 - w) * dec + w * ev
+            labels = blend[0].argmax(0) * obs
+            pred = to_grid((labels[None] == cats[:, None, None]).numpy(), state.geom, gt.geom)
+            scores.setdefault(f"{w:g} decoded map", []).extend(
+                mask_scores(p & seen, t, seen).iou for p, t in zip(pred, truth, strict=True)
+            )
+            logits = own + b * decoder_prior_logits(blend)[cats]
+            probs = torch.sigmoid(logits) * obs
+            logits = logits + head.timing_logits(state, texts, labels, None, probs)
+            probs = torch.sigmoid(logits) * obs
+            for t in THRESHOLDS:
+                pred = to_grid((probs >= t).numpy(), state.geom, gt.geom) & seen
+                scores.setdefault(f"{w:g} Ours+temporal@{t:g}", []).extend(
+                    mask_scores(p, g, seen).iou for p, g in zip(pred, truth, strict=True)
+                )
+        print(f"scored {tour.name}", flush=True)
+    kinds = np.array(types)
+    table = {}
+    for key, v in scores.items():
+        v = np.array(v)
+        table[key] = [round(100 * float(v.mean()), 2)] + [
+            round(100 * float(v[kinds == k].mean()), 2) for k in E.QUESTION_TYPES
+        ]
+        print(key, table[key])
+    Path(out).write_text(json.dumps({"questions": len(types), "tours": tours, "iou": table},
+                                    indent=1))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:])
