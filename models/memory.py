@@ -59,10 +59,10 @@ FLOOR_BIN_MM = 20
 HEIGHT_RANGE_M = (-0.5, 2.5)
 # class evidence: probabilities are added as integers in 1/255ths; a cell whose largest sum
 # would pass EVIDENCE_MAX has all its sums halved (an older view then counts half), so the sums
-# fit 16 bits on disk and every update is exact integer arithmetic (a reloaded memory answers
-# bit-identically)
+# are int16 in memory and on disk and every update is exact integer arithmetic (a reloaded
+# memory answers bit-identically)
 EVIDENCE_SCALE = 255
-EVIDENCE_MAX = 65535
+EVIDENCE_MAX = 32767
 
 
 def quantise_probs(logits: torch.Tensor) -> torch.Tensor:
@@ -88,22 +88,23 @@ def _add_evidence(
     seen: torch.Tensor,
     gate_mm: int | None,
 ) -> None:
-    """One frame's points into the class evidence (`SceneMemoryModel.update`): cells (n,)
-    distinct, probs (n, K) int32, height_mm their heights, top_mm / seen the cells' highest
-    point and observed flag before this frame."""
+    """One frame's points into the class evidence (`SceneMemoryModel.update`): evidence
+    (n_cells, K) int16, cells (n,) distinct, probs (n, K) int32, height_mm their heights,
+    top_mm / seen the cells' highest point and observed flag before this frame. The sums are
+    made in int32 and halved before they are stored back."""
     if gate_mm is None:
         restart, add = ~seen, seen
     else:
         restart = ~seen | (height_mm > top_mm + gate_mm)
         add = ~restart & (height_mm >= top_mm - gate_mm)
-    evidence[cells[restart]] = probs[restart]
+    evidence[cells[restart]] = probs[restart].to(evidence.dtype)
     if bool(add.any()):
         c = cells[add]
-        total = evidence[c] + probs[add]
+        total = evidence[c].to(torch.int32) + probs[add]
         full = total.amax(1) > EVIDENCE_MAX
         if bool(full.any()):
             total[full] = torch.div(total[full], 2, rounding_mode="floor")
-        evidence[c] = total
+        evidence[c] = total.to(evidence.dtype)
 
 
 def _grown_axis(lo_cell: int, hi_cell: int, n: int, block: int) -> tuple[int, int]:
@@ -132,7 +133,7 @@ class SceneMemory:
     # (rows*cols,) int32: the highest point seen in each observed cell, in millimetres (the
     # height gate's reference, `SceneMemoryModel.step`); meaningless where never observed
     top_mm: torch.Tensor | None = None
-    # (rows*cols, num_classes) int32 or None: each cell's class evidence (module docstring),
+    # (rows*cols, num_classes) int16 or None: each cell's class evidence (module docstring),
     # kept by memories made with it (`create(..., evidence_classes=K)`); zero where never seen
     evidence: torch.Tensor | None = None
     # what the heads derive from this memory, keyed by its version (`Pipeline.answer_many`)
@@ -153,7 +154,7 @@ class SceneMemory:
         n = geom.rows * geom.cols
         evidence = None
         if evidence_classes:
-            evidence = torch.zeros(n, evidence_classes, dtype=torch.int32, device=device)
+            evidence = torch.zeros(n, evidence_classes, dtype=torch.int16, device=device)
         return cls(
             geom,
             torch.zeros(n, mem_dim, device=device),
@@ -301,8 +302,8 @@ class SceneMemory:
             "temporal_bits": self.temporal.bits.cpu()[obs].contiguous(),
             "top_mm": self.top_mm.cpu()[obs].contiguous(),
         }
-        if self.evidence is not None:  # sums never pass EVIDENCE_MAX: 16 bits, exactly
-            tensors["evidence"] = self.evidence.cpu()[obs].to(torch.uint16).contiguous()
+        if self.evidence is not None:  # int16 sums (never past EVIDENCE_MAX), 2 bytes a class
+            tensors["evidence"] = self.evidence.cpu()[obs].contiguous()
         meta = {
             "format": "sparse-3" if self.evidence is None else "sparse-4",
             "geom": json.dumps(self.geom.to_dict()),
@@ -349,8 +350,8 @@ class SceneMemory:
             top[observed] = t["top_mm"]
         evidence = None
         if "evidence" in t:  # sparse-4
-            evidence = torch.zeros(n, t["evidence"].shape[1], dtype=torch.int32)
-            evidence[observed] = t["evidence"].to(torch.int32)
+            evidence = torch.zeros(n, t["evidence"].shape[1], dtype=torch.int16)
+            evidence[observed] = t["evidence"]
             evidence = evidence.to(device)
         return cls(geom, features.to(device), observed.to(device), temporal, top.to(device),
                    evidence)  # fmt: skip
@@ -510,7 +511,7 @@ class SceneMemoryModel(nn.Module, Checkpointable):
         unobserved cells unchanged. Out of place (differentiable) when grad is enabled, in
         place otherwise.
 
-        evidence (n_cells, K) int32, with ``probs`` (N, K) int32 (`quantise_probs` of the
+        evidence (n_cells, K) int16, with ``probs`` (N, K) int32 (`quantise_probs` of the
         winning pixels, ``proj``'s rows), and observed and top_mm: the class evidence, updated
         in place frame by frame: a cell seen for the first time, or by a point more than
         ``gate_m`` above the highest it has seen (a surface over what was seen before, which

@@ -229,7 +229,7 @@ def synthetic_memory(pipe: Pipeline, side: int, seed: int = 0) -> SceneMemory:
     if state.evidence is not None:  # votes as a tour's: a few hundred, one class leading
         votes = rng.integers(0, 40, (n, classes)).astype(np.int32)
         votes[np.arange(n), rng.integers(0, classes, n)] += 300
-        state.evidence[obs_t] = torch.from_numpy(votes)
+        state.evidence[obs_t] = torch.from_numpy(votes).to(state.evidence.dtype)
     return state
 
 

@@ -375,15 +375,15 @@ def test_class_evidence_restarts_on_a_higher_surface_and_ignores_points_under_th
 
 
 def test_class_evidence_is_halved_before_it_overflows_16_bits() -> None:
-    """test that a cell whose largest sum would pass 65535 has all its sums halved (floor), so
-    the file's 16-bit sums hold it exactly, and the proportions stay."""
+    """test that a cell whose largest sum would pass 32767 has all its sums halved (floor), so
+    the int16 sums hold it exactly, and the proportions stay."""
     from models.memory import EVIDENCE_MAX
 
     model = SceneMemoryModel(TINY_MEMORY)
     state = SceneMemory.create(8, MapGeometry(0, 0, 0.02, 1, 2), evidence_classes=3)
     with torch.no_grad():
         model.step(state, _proj([([0], [0.5])]), gate_m=0.05, probs=_probs([[255, 0, 0]]))
-        state.evidence[0] = torch.tensor([EVIDENCE_MAX - 100, 1001, 3], dtype=torch.int32)
+        state.evidence[0] = torch.tensor([EVIDENCE_MAX - 100, 1001, 3], dtype=torch.int16)
         model.step(state, _proj([([0], [0.5])]), gate_m=0.05, probs=_probs([[200, 50, 5]]))
     assert state.evidence[0].tolist() == [(EVIDENCE_MAX + 100) // 2, 1051 // 2, 8 // 2]
 
@@ -406,7 +406,7 @@ def test_the_evidence_of_a_whole_tour_equals_frame_by_frame_and_survives_a_reloa
     tmp_path,
 ) -> None:
     """test that a pipeline with class evidence builds the same evidence from a tour in one
-    call and frame by frame, that its file (format sparse-4, 16-bit sums) reloads it exactly,
+    call and frame by frame, that its file (format sparse-4, int16 sums) reloads it exactly,
     mid-tour, and goes on as the memory kept, that the map grows with it, and that a copy
     holds its own evidence."""
     from safetensors import safe_open
@@ -426,7 +426,7 @@ def test_the_evidence_of_a_whole_tour_equals_frame_by_frame_and_survives_a_reloa
     steps.save(path, quant=127)
     with safe_open(str(path), framework="pt") as f:
         assert f.metadata()["format"] == "sparse-4"
-        assert f.get_tensor("evidence").dtype == torch.uint16
+        assert f.get_tensor("evidence").dtype == torch.int16
     back = SceneMemory.load(path)
     assert torch.equal(back.evidence, steps.evidence)
     for i in range(3, 6):
