@@ -492,7 +492,8 @@ class Pipeline:
         its labels when the answers use the instance timing or None) for this version of the
         memory, computed once and kept in ``state.cache``; None when
         nothing was observed."""
-        key = (state.temporal.n_frames, state.geom, self.fast, self.uses_timing)
+        key = (state.temporal.n_frames, state.geom, self.fast, self.uses_timing,
+               self.cfg.evidence_weight)  # fmt: skip
         slot = ("answer", id(self.lingunet))  # pipelines sharing a memory keep their own
         hit = state.cache.get(slot)
         if hit is not None and hit[0] == key:
