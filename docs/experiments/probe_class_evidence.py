@@ -10,13 +10,15 @@ question with Ours+temporal's head (its LingUNet, decoder prior and instance tim
 ``(1 - w) * decoder + w * evidence`` for each evidence share w, and scores the decoded map's
 category cells (as SMNetDecoder answers) on the same maps. Prints and writes the mean top-down
 IoU in percent (all, spatial, first, last) of each (w, threshold); the head's own blend a, b, c
-as loaded.
+as loaded. With EVIDENCE_TEMPERATURE=T in the environment the votes are the softmax of the
+logits / T (T < 1: sharper votes, nearer a majority vote; T = 1: as shipped).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,15 +26,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import models.pipeline as P
 from models import evaluate as E
 from models._evalmodels import Method, load_models
 from models.lingunet import decoder_prior_logits
+from models.memory import quantise_probs
 from models.metrics import mask_scores, to_grid
 from models.question import question_category_ids
 
 SHARES = (0.0, 0.25, 0.35, 0.5, 0.75, 1.0)
 THRESHOLDS = (0.25, 0.3, 0.35, 0.4, 0.45)
 METHODS = [Method.SMNET_DECODER, Method.OURS_TEMPORAL]
+TEMPERATURE = float(os.environ.get("EVIDENCE_TEMPERATURE", "1"))
+if TEMPERATURE != 1:
+    P.quantise_probs = lambda logits: quantise_probs(logits.float() / TEMPERATURE)
 
 
 def ingested(models, tour: Path, cache: Path):
