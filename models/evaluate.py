@@ -57,7 +57,7 @@ from models.metrics import (
     summarise,
     to_grid,
 )
-from models.pipeline import CHECKPOINT_FILES, PIPELINE_FILE, Frames, Pipeline
+from models.pipeline import CHECKPOINT_FILES, PIPELINE_FILE, Frames, Pipeline, blended_map
 from models.pose_noise import PoseNoise
 from models.question import QuestionEncoder, parse_question
 from models.temporal import N_SEGMENTS
@@ -540,15 +540,8 @@ def _topdown_outputs(
     )
     labels = functools.cache(lambda: decoded()[0].argmax(0) * observed)  # (R, Cc), 0 unobserved
 
-    @functools.cache
-    def head_map(weight: float) -> torch.Tensor:
-        """(1, K, R, Cc) the map a head with this ``evidence_weight`` answers from
-        (`Pipeline.answer_map`; the decoder's, computed once, when the memory has no evidence)."""
-        if weight <= 0 or state.evidence is None:
-            return decoded()
-        ev = state.evidence_probs()
-        return ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
-
+    # (1, K, R, Cc) the map a head with this ``evidence_weight`` answers from, the decoder run once
+    head_map = functools.cache(lambda w: blended_map(decoded, state, w))
     log_odds = functools.cache(lambda w: decoder_prior_logits(head_map(w)))  # (K, R, Cc)
     head_labels = functools.cache(lambda w: head_map(w)[0].argmax(0) * observed)  # (R, Cc)
     if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:

@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -53,6 +54,7 @@ __all__ = [
     "OutputSpace",
     "Pipeline",
     "PipelineConfig",
+    "blended_map",
     "egocentric_lookup",
     "native_bf16",
 ]
@@ -183,6 +185,22 @@ class Frames:
 
     def slice(self, lo: int, hi: int) -> Frames:
         return Frames(self.rgb[lo:hi], self.depth_m[lo:hi], self.c2w[lo:hi], self.intr)
+
+
+def blended_map(
+    decoded: Callable[[], torch.Tensor],
+    state: SceneMemory,
+    weight: float,
+    box: tuple[int, int, int, int] | None = None,
+) -> torch.Tensor:
+    """(1, K, rows, cols) ``(1 - weight) * decoded() + weight * state.evidence_probs(box)``,
+    the map the answers read (`PipelineConfig.evidence_weight`); ``decoded()``, the decoder's
+    class probabilities on the same cells, is called only when its share is not 0, and alone
+    for a memory without evidence."""
+    if weight <= 0 or state.evidence is None:
+        return decoded()
+    ev = state.evidence_probs(box)
+    return ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
 
 
 def egocentric_lookup(
@@ -433,13 +451,8 @@ class Pipeline:
         (``evidence_weight``'s blend of the decoder's `class_probs` and the memory's class
         evidence; the decoder's alone for a memory without evidence), zero off the observed
         cells; ``box`` as `memory_input`."""
-        w = self.cfg.evidence_weight
-        if w <= 0 or state.evidence is None:
-            return self.class_probs(state, box).float()
-        ev = state.evidence_probs(box)
-        if w >= 1:
-            return ev
-        return (1 - w) * self.class_probs(state, box).float() + w * ev
+        return blended_map(lambda: self.class_probs(state, box).float(), state,
+                           self.cfg.evidence_weight, box)  # fmt: skip
 
     def answer_priors(self, log_odds: torch.Tensor | None, questions: list[str]):
         """(Q, rows, cols) float32 each question's prior for a LingUNet with
