@@ -57,9 +57,16 @@ from models.metrics import (
     summarise,
     to_grid,
 )
-from models.pipeline import CHECKPOINT_FILES, PIPELINE_FILE, Frames, Pipeline, blended_map
+from models.pipeline import (
+    CHECKPOINT_FILES,
+    PIPELINE_FILE,
+    Frames,
+    Pipeline,
+    blended_map,
+    reweigh_classes,
+)
 from models.pose_noise import PoseNoise
-from models.question import QuestionEncoder, parse_question
+from models.question import QuestionEncoder, parse_question, question_category_ids
 from models.temporal import N_SEGMENTS
 from storage.conventions import MapGeometry, category_id
 from storage.tourfile import (
@@ -540,8 +547,9 @@ def _topdown_outputs(
     )
     labels = functools.cache(lambda: decoded()[0].argmax(0) * observed)  # (R, Cc), 0 unobserved
 
-    # (1, K, R, Cc) the map a head with this ``evidence_weight`` answers from, the decoder run once
-    head_map = functools.cache(lambda w: blended_map(decoded, state, w))
+    # (1, K, R, Cc) the map a head with these (``evidence_weight``, ``class_weights``) answers
+    # from, the decoder run once
+    head_map = functools.cache(lambda w: blended_map(decoded, state, w[0], class_weights=w[1]))
     log_odds = functools.cache(lambda w: decoder_prior_logits(head_map(w)))  # (K, R, Cc)
     head_labels = functools.cache(lambda w: head_map(w)[0].argmax(0) * observed)  # (R, Cc)
     if Method.LANG_ONLY in methods or Method.OURS_TEMPORAL in methods:
@@ -560,7 +568,7 @@ def _topdown_outputs(
                                    for i in range(0, len(texts), 8)])  # fmt: skip
                 out[m] = _Output(probs, threshold=thr, ego_threshold=ego)
             elif m in (Method.OURS, Method.OURS_TEMPORAL):
-                w = head.cfg.evidence_weight
+                w = (head.cfg.evidence_weight, head.cfg.class_weights)
                 prior = head.answer_priors(log_odds(w), texts)  # None without a decoder prior
                 timing = (functools.partial(head.timing_logits, state, texts, head_labels(w),
                                             None) if head.uses_timing else None)  # fmt: skip
@@ -608,6 +616,121 @@ PRIOR_WEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 # the instance-timing weights it tries (`models.instances`: a logit penalty per unit of the
 # tour's length by which an instance missed being the first / last one)
 TIMING_WEIGHTS = (0.0, 5.0, 10.0, 20.0, 50.0, 200.0)
+
+
+# the factors `fit_class_weights` tries on one class's weight at a time, and its passes
+CLASS_WEIGHT_FACTORS = (0.5, 0.7, 1.4, 2.0)
+CLASS_WEIGHT_ROUNDS = 2
+
+
+@dataclass
+class _FitTour:
+    """One tour's parts of a decoder-prior head's answers that the class weights leave alone:
+    ``own`` (Q, R, Cc) its LingUNet's logits without the prior (the blend's a * own + c), the
+    unweighted map (1, K, R, Cc), and the truth moved onto the memory's grid."""
+
+    state: SceneMemory
+    texts: list[str]
+    cats: torch.Tensor  # (Q,) category ids
+    own: torch.Tensor
+    blend: torch.Tensor
+    observed: torch.Tensor  # (R, Cc) bool
+    seen: torch.Tensor  # (R, Cc) bool, the ground truth's observed cells there
+    truth: torch.Tensor  # (Q, R, Cc) bool
+    n_truth: np.ndarray  # (Q,) each answer's cells on the whole ground-truth grid
+
+
+@torch.no_grad()
+def _fit_tour(ing: _Ingested, head: Pipeline, method: Method) -> _FitTour:
+    state, gt = ing.state, ing.gt
+    seen = gt.observed_map.astype(bool)
+    truth = [np.isin(gt.instance_map, a) & seen for a in ing.answers]
+    observed = state.observed_map()
+    mm = head.memory_model
+    blend = blended_map(lambda: mm.class_probs(mm.decoder_input(state), observed).float(),
+                        state, head.cfg.evidence_weight)  # fmt: skip
+    x = _map_input(head, state, functools.cache(state.temporal_map))
+    zero = torch.zeros(len(ing.texts), *observed.shape)
+    own = torch.cat([head.lingunet.answer_batch(x, ing.q_emb[method][i : i + 4], zero[i : i + 4])
+                     for i in range(0, len(ing.texts), 4)]).float()  # fmt: skip
+    return _FitTour(
+        state, ing.texts, question_category_ids(ing.texts), own, blend, observed,
+        torch.from_numpy(to_grid(seen, gt.geom, state.geom)),
+        torch.from_numpy(np.stack([to_grid(t, gt.geom, state.geom) for t in truth])),
+        np.array([int(t.sum()) for t in truth]),
+    )  # fmt: skip
+
+
+@torch.no_grad()
+def _fit_ious(
+    tours: Sequence[_FitTour], head: Pipeline, weights: Sequence[float], thresholds: Sequence[float]
+) -> np.ndarray:
+    """(len(thresholds),) the head's mean top-down IoU over the tours' questions with its
+    map's ``class_weights`` set to ``weights``, as `Pipeline.answer_many` answers."""
+    b = float(head.lingunet.prior_mix[1])
+    total, n = np.zeros(len(thresholds)), 0
+    for t in tours:
+        m = reweigh_classes(t.blend, weights)
+        logits = t.own + b * decoder_prior_logits(m)[t.cats]
+        obs = t.observed.float()
+        if head.uses_timing:
+            labels = m[0].argmax(0) * t.observed
+            logits = logits + head.timing_logits(t.state, t.texts, labels, None,
+                                                 torch.sigmoid(logits) * obs)  # fmt: skip
+        probs = torch.sigmoid(logits) * obs
+        for k, thr in enumerate(thresholds):
+            p = (probs >= thr) & t.seen
+            inter = (p & t.truth).flatten(1).sum(1).numpy()
+            union = p.flatten(1).sum(1).numpy() + t.n_truth - inter
+            total[k] += np.where(union > 0, inter / np.maximum(union, 1), 1.0).sum()
+        n += len(t.texts)
+    return total / max(n, 1)
+
+
+@torch.no_grad()
+def fit_class_weights(
+    ingested: Sequence[_Ingested],
+    models: Models,
+    method: Method = Method.OURS_TEMPORAL,
+    thresholds: Sequence[float] = (0.2, 0.25, 0.3, 0.35, 0.4),
+    factors: Sequence[float] = CLASS_WEIGHT_FACTORS,
+    rounds: int = CLASS_WEIGHT_ROUNDS,
+) -> dict[str, Any]:
+    """`PipelineConfig.class_weights` for a decoder-prior head, fitted on ingested (val) tours:
+    coordinate ascent from all 1, each class in turn (void first) trying its weight times each
+    of ``factors``, a change kept only when it raises the best mean top-down IoU over
+    ``thresholds``, ``rounds`` passes. The head's other settings (prior weight, timing weight)
+    as they are now. Returns {"class_weights", "threshold" (the best with them), "iou",
+    "iou_before" (all weights 1, at its best threshold), "trace" [[class, weight, iou], ...]}."""
+    head = models.heads[method]
+    if not _has_prior(head):
+        raise ValueError(f"{method.value} has no decoder prior: no class weights to fit")
+    k = head.memory_model.config.num_classes
+    tours = [_fit_tour(ing, head, method) for ing in ingested]
+    weights = [1.0] * k
+    ious = _fit_ious(tours, head, weights, thresholds)
+    before, best = float(ious.max()), float(ious.max())
+    trace = []
+    for _ in range(rounds):
+        for c in range(k):
+            start = weights[c]
+            for f in factors:
+                trial = [*weights[:c], start * f, *weights[c + 1 :]]
+                got = float(_fit_ious(tours, head, trial, thresholds).max())
+                if got > best + 1e-6:
+                    best, weights = got, trial
+            trace.append([c, round(weights[c], 4), round(best, 4)])
+            log.info("class %d weight %.3g: IoU %.4f", c, weights[c], best)
+    ious = _fit_ious(tours, head, weights, thresholds)
+    tie = lambda i: (ious[i], -abs(thresholds[i] - 0.5))  # noqa: E731
+    t_best = thresholds[max(range(len(thresholds)), key=tie)]
+    return {"class_weights": [round(w, 4) for w in weights], "threshold": float(t_best),
+            "iou": round(best, 4), "iou_before": round(before, 4), "trace": trace}  # fmt: skip
+
+
+def set_class_weights(pipe: Pipeline, weights: Sequence[float]) -> None:
+    """Set a pipeline's ``class_weights`` (`PipelineConfig`; the answer cache is keyed on them)."""
+    pipe.cfg = dataclasses.replace(pipe.cfg, class_weights=tuple(float(w) for w in weights))
 
 
 # -- the table ------------------------------------------------------------------------------
@@ -738,6 +861,7 @@ def calibrate(
     progress: Progress | None = None,
     prior_weights: Sequence[float] = PRIOR_WEIGHTS,
     timing_weights: Sequence[float] = TIMING_WEIGHTS,
+    class_weights: bool = True,
 ) -> dict[str, Any]:
     """Answer thresholds chosen on whole (val) tours: the mean top-down IoU of each method at
     each threshold, and the best; written to ``weights/thresholds.json`` (and ``pipeline.json``
@@ -747,7 +871,10 @@ def calibrate(
     written into its checkpoint by `write_prior_weights`); one with temporal features too gets
     its instance timing's weight chosen with them, among ``timing_weights`` (``iou_timing``
     {r: {d: {threshold: IoU}}}; ``best_timing``, written to ``pipeline.json`` by
-    `write_timing_weight`). Then, with those chosen, each method's threshold for its
+    `write_timing_weight`). Then, with ``class_weights``, Ours+temporal's map's class weights
+    fitted with its threshold (`fit_class_weights`; ``class_weights`` in the result, written
+    by `write_class_weights`), shared by Ours, whose threshold is chosen again with them
+    (``iou_ours_class_weights``). Then, with all those chosen, each method's threshold for its
     egocentric answers, on the val frames' answer pixels (``iou_egocentric``, mean over the
     questions with egocentric frames; ``best_egocentric``). Each tour is read and ingested
     once."""
@@ -809,6 +936,23 @@ def calibrate(
             set_prior_weight(models.heads[Method(m)].lingunet, float(r))
     for m, d in best_timing.items():
         set_timing_weight(models.heads[Method(m)], d)
+    ot = Method.OURS_TEMPORAL
+    if class_weights and ot in run and _has_prior(models.heads[ot]):
+        fit = fit_class_weights(ingested, models, Method.OURS_TEMPORAL, thresholds)
+        out["class_weights"] = fit
+        best[Method.OURS_TEMPORAL.value] = fit["threshold"]
+        for m in (Method.OURS, Method.OURS_TEMPORAL):
+            if isinstance(models.heads.get(m), Pipeline):
+                set_class_weights(models.heads[m], fit["class_weights"])
+        if Method.OURS in run:  # Ours answers from the same map: its threshold again
+            got: dict[float, list[float]] = {}
+            for ing in ingested:
+                for t, per in _sweep_topdown(ing, models, [Method.OURS], cfg, timer,
+                                             thresholds).items():  # fmt: skip
+                    got.setdefault(t, []).extend(per[Method.OURS])
+            v = {f"{t:g}": round(float(np.mean(x)), 4) for t, x in got.items()}
+            out["iou_ours_class_weights"] = v
+            best[Method.OURS.value] = float(max(v, key=lambda k: (v[k], tie(k))))
     ego: dict[Method, dict[float, list[float]]] = {}
     for ing in ingested:
         for t, per in _sweep_egocentric(ing, models, run, cfg, timer, thresholds,
@@ -837,6 +981,17 @@ def write_prior_weights(weights: str | Path, best_blend: dict[str, float | str])
         net = LingUNet.from_checkpoint(files[Method(m)])
         set_prior_weight(net, float(r))
         net.save_checkpoint(files[Method(m)])
+
+
+def write_class_weights(weights: str | Path, fit: dict[str, Any] | None) -> None:
+    """Store the fitted class weights (`calibrate`'s ``class_weights``, `fit_class_weights`)
+    as ``class_weights`` in the weights' ``pipeline.json``."""
+    path = Path(weights) / PIPELINE_FILE
+    if not fit or not path.is_file():
+        return
+    cfg = json.loads(path.read_text())
+    cfg["class_weights"] = list(fit["class_weights"])
+    path.write_text(json.dumps(cfg, indent=1))
 
 
 def write_timing_weight(weights: str | Path, best_timing: dict[str, float]) -> None:

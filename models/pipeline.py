@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -57,6 +57,7 @@ __all__ = [
     "blended_map",
     "egocentric_lookup",
     "native_bf16",
+    "reweigh_classes",
 ]
 
 # The fast answer path works on the observed cells' bounding box grown by this margin (beyond
@@ -158,6 +159,12 @@ class PipelineConfig:
     # and memories keep no evidence; 1: the evidence alone, the decoder not run to answer.
     # Memories made without evidence answer from the decoder's map whatever it is
     evidence_weight: float = 0.0
+    # per-class weights of that map (void first, then `CATEGORIES`), each cell's weighted
+    # probabilities renormalised to sum to 1: a re-weighting of the classes' priors that trades
+    # the classes' cells against each other (a weight under 1 for void makes the map claim more
+    # cells for objects). Empty: none. Fitted by `emqa calibrate`
+    # (`models.evaluate.fit_class_weights`)
+    class_weights: tuple[float, ...] = ()
 
     @property
     def egocentric_answer_threshold(self) -> float:
@@ -192,15 +199,32 @@ def blended_map(
     state: SceneMemory,
     weight: float,
     box: tuple[int, int, int, int] | None = None,
+    class_weights: Sequence[float] = (),
 ) -> torch.Tensor:
     """(1, K, rows, cols) ``(1 - weight) * decoded() + weight * state.evidence_probs(box)``,
     the map the answers read (`PipelineConfig.evidence_weight`); ``decoded()``, the decoder's
     class probabilities on the same cells, is called only when its share is not 0, and alone
-    for a memory without evidence."""
+    for a memory without evidence. With ``class_weights`` (K,) each cell's probabilities are
+    multiplied by them and renormalised (`reweigh_classes`)."""
     if weight <= 0 or state.evidence is None:
-        return decoded()
-    ev = state.evidence_probs(box)
-    return ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
+        m = decoded()
+    else:
+        ev = state.evidence_probs(box)
+        m = ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
+    return reweigh_classes(m, class_weights) if len(class_weights) else m
+
+
+def reweigh_classes(probs: torch.Tensor, class_weights: Sequence[float]) -> torch.Tensor:
+    """(1, K, rows, cols) class probabilities times ``class_weights`` (K,), renormalised to
+    sum to 1 in each cell; cells that were all 0 (unobserved) stay 0."""
+    k = probs.shape[1]
+    if len(class_weights) != k:
+        raise ValueError(f"class_weights has {len(class_weights)} values for a map of {k} classes")
+    w = torch.tensor(class_weights, dtype=probs.dtype, device=probs.device)
+    if (w <= 0).any():
+        raise ValueError(f"class_weights must be positive, got {list(class_weights)}")
+    x = probs * w[:, None, None]
+    return x / x.sum(1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
 
 
 def egocentric_lookup(
@@ -258,6 +282,10 @@ class Pipeline:
                              f"gives {want}")  # fmt: skip
         if lingunet.config.q_dim != question_encoder.config.hidden_dim:
             raise ValueError("lingunet q_dim != question encoder hidden_dim")
+        cw = cfg.class_weights
+        if cw and (len(cw) != mem.num_classes or min(cw) <= 0):
+            raise ValueError(f"class_weights must be {mem.num_classes} positive numbers (void "
+                             f"first), got {list(cw)}")  # fmt: skip
         self.encoder = encoder.eval()
         self.memory_model = memory_model.eval()
         self.lingunet = lingunet.eval()
@@ -452,7 +480,7 @@ class Pipeline:
         evidence; the decoder's alone for a memory without evidence), zero off the observed
         cells; ``box`` as `memory_input`."""
         return blended_map(lambda: self.class_probs(state, box).float(), state,
-                           self.cfg.evidence_weight, box)  # fmt: skip
+                           self.cfg.evidence_weight, box, self.cfg.class_weights)  # fmt: skip
 
     def answer_priors(self, log_odds: torch.Tensor | None, questions: list[str]):
         """(Q, rows, cols) float32 each question's prior for a LingUNet with
@@ -506,7 +534,7 @@ class Pipeline:
         memory, computed once and kept in ``state.cache``; None when
         nothing was observed."""
         key = (state.temporal.n_frames, state.geom, self.fast, self.uses_timing,
-               self.cfg.evidence_weight)  # fmt: skip
+               self.cfg.evidence_weight, self.cfg.class_weights)  # fmt: skip
         slot = ("answer", id(self.lingunet))  # pipelines sharing a memory keep their own
         hit = state.cache.get(slot)
         if hit is not None and hit[0] == key:

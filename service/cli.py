@@ -132,6 +132,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from models.evaluate import (
         calibrate,
         tour_files,
+        write_class_weights,
         write_prior_weights,
         write_thresholds,
         write_timing_weight,
@@ -143,13 +144,16 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         progress = _Progresses()
         tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
                            progress=progress)  # fmt: skip
-        result = calibrate(tours, weights, progress=progress)
+        result = calibrate(tours, weights, progress=progress,
+                           class_weights=not args.no_class_weights)  # fmt: skip
     print(json.dumps(result, indent=1))
     if args.write:
         write_thresholds(weights, result["best"], result.get("best_egocentric"))
         write_prior_weights(weights, result.get("best_blend", {}))
         write_timing_weight(weights, result.get("best_timing", {}))
-        sys.stderr.write(f"wrote the thresholds (decoder-prior and timing weights) to {weights}\n")
+        write_class_weights(weights, result.get("class_weights"))
+        sys.stderr.write(f"wrote the thresholds (decoder-prior, timing and class weights) to "
+                         f"{weights}\n")  # fmt: skip
     return 0
 
 
@@ -683,8 +687,8 @@ def _parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser(
         "calibrate",
-        help="answer thresholds (top-down and egocentric), decoder-prior and timing weights "
-        "from val tours",
+        help="answer thresholds (top-down and egocentric), decoder-prior, timing and class "
+        "weights from val tours",
     )
     cal.add_argument("--split", choices=("train", "val", "test"), default="val")
     cal.add_argument("--houses", type=int, default=2)
@@ -693,6 +697,11 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--weights", default=None, help="weights folder (default: the repo's)")
     cal.add_argument("--cache", default=None, help="keep / reuse the tours here")
     cal.add_argument("--write", action="store_true", help="store the best with the weights")
+    cal.add_argument(
+        "--no-class-weights",
+        action="store_true",
+        help="do not fit the answer map's class weights (keep those stored)",
+    )
     cal.set_defaults(func=_cmd_calibrate)
 
     rp = sub.add_parser("reliability", help="the reliability suite (docs/reliability.md)")

@@ -311,6 +311,58 @@ def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(tiny_to
     assert Pipeline.from_dir(tmp_path / "w").uses_timing
 
 
+def test_the_class_weight_fit_scores_as_evaluate_does_and_is_written(tiny_tour, tmp_path) -> None:
+    """test that the class-weight fit scores a weighting exactly as `evaluate`'s own sweep
+    scores the head with those weights set (a memory keeping class evidence, a decoder-prior
+    head with the instance timing), never ends below where it began, and that
+    write_class_weights stores its weights where the pipeline reads them."""
+    from models._evalmodels import load_models
+    from models.evaluate import (
+        EvalConfig,
+        _fit_ious,
+        _fit_tour,
+        _ingest_tour,
+        _sweep_topdown,
+        _Timer,
+        fit_class_weights,
+        set_class_weights,
+        write_class_weights,
+    )
+    from models.lingunet import LingUNet
+    from models.pipeline import Pipeline
+
+    torch.manual_seed(3)
+    models = load_models(None, random_init=True, sizes=TINY_SIZES)
+    models.ingest.cfg = replace(models.ingest.cfg, evidence_weight=0.5)
+    ot = Method.OURS_TEMPORAL
+    head = models.heads[ot]
+    head.lingunet = LingUNet(replace(head.lingunet.config, decoder_prior=True)).eval()
+    head.lingunet.prior_mix.data = torch.tensor([1.0, 1.0, 4.0])  # answers near 0.5
+    head.cfg = replace(head.cfg, evidence_weight=0.5, instance_timing=50.0)
+    ing = _ingest_tour(tiny_tour, models, [ot], EvalConfig(), _Timer())
+    assert ing.state.evidence is not None
+    k = head.memory_model.config.num_classes
+    w = [0.3] + [1.0 + c for c in range(1, k)]
+    thresholds = (0.3, 0.5, 0.7)
+    fast = _fit_ious([_fit_tour(ing, head, ot)], head, w, thresholds)
+    set_class_weights(head, w)
+    with torch.no_grad():  # as evaluate_tour and calibrate run it
+        swept = _sweep_topdown(ing, models, [ot], EvalConfig(), _Timer(), thresholds)
+    set_class_weights(head, ())
+    assert fast == pytest.approx([np.mean(swept[t][ot]) for t in thresholds], abs=1e-9)
+    fit = fit_class_weights([ing], models, ot, thresholds, factors=(0.2, 5.0), rounds=1)
+    assert len(fit["class_weights"]) == k and fit["threshold"] in thresholds
+    assert fit["iou"] >= fit["iou_before"] and len(fit["trace"]) == k
+    (tmp_path / "pipeline.json").write_text(json.dumps({"use_temporal": True}))
+    write_class_weights(tmp_path, {"class_weights": w})
+    assert json.loads((tmp_path / "pipeline.json").read_text())["class_weights"] == w
+    pipe = models.heads[ot]
+    pipe.save_dir(tmp_path / "w")
+    cfg = json.loads((tmp_path / "w" / "pipeline.json").read_text()) | {"class_weights": w}
+    (tmp_path / "w" / "pipeline.json").write_text(json.dumps(cfg))
+    assert Pipeline.from_dir(tmp_path / "w").cfg.class_weights == tuple(w)
+
+
 def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(tiny_tour,
                                                                        tmp_path) -> None:
     """test that calibrate scores egocentric answers at each threshold and picks the best,

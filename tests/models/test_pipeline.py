@@ -398,6 +398,51 @@ def test_answers_read_the_blend_of_the_decoded_map_and_the_class_evidence(
     assert torch.equal(pipe.answer_map(old), pipe.class_probs(old).float())
 
 
+def test_class_weights_reweigh_the_map_the_answers_read(monkeypatch) -> None:
+    """test that ``class_weights`` multiply each cell's class probabilities and renormalise
+    them (unobserved cells stay 0; equal weights change nothing), that both paths answer alike
+    from the reweighed map and differently from the plain one, that the fast path's cache does
+    not serve answers made with other weights, and that weights of the wrong length or not
+    positive are refused with a message."""
+    from models.lingunet import LingUNet
+    from models.pipeline import reweigh_classes
+
+    monkeypatch.setattr(Pipeline, "_autocast", lambda self: torch.autocast("cpu", enabled=False))
+    torch.manual_seed(4)
+    pipe = tiny_pipeline()
+    pipe.lingunet = LingUNet(replace(pipe.lingunet.config, out_stride=2, decoder_prior=True))
+    pipe.lingunet.prior_mix.data = torch.tensor([1.0, 1.0, 8.0])
+    for p in pipe.memory_model.decoder.parameters():
+        p.data.normal_(0, 0.3)
+    pipe.cfg = replace(pipe.cfg, height_gate_m=0.05, instance_timing=50.0, evidence_weight=0.5)
+    state = pipe.update_memory(pipe.new_state(), random_frames(4, seed=5))
+    k = pipe.memory_model.config.num_classes
+    plain_map = pipe.answer_map(state)
+    w = tuple(0.25 if c == 0 else 1.0 + c for c in range(k))
+    want = plain_map * torch.tensor(w)[:, None, None]
+    want = want / want.sum(1, keepdim=True).clamp_min(1e-30)
+    assert torch.allclose(reweigh_classes(plain_map, w), want)
+    assert torch.allclose(reweigh_classes(plain_map, (3.0,) * k), plain_map, atol=1e-6)
+    qs = ["where is my couch?", "where did you first see the bed?",
+          "where did you last see the table?"]  # fmt: skip
+    plain = pipe.answer_many(state, qs)  # the fast path, its cache filled without weights
+    pipe.cfg = replace(pipe.cfg, class_weights=w)
+    got = pipe.answer_map(state)
+    assert torch.allclose(got, want)
+    obs = state.observed_map()
+    assert torch.equal(got[0].sum(0)[~obs], torch.zeros(int((~obs).sum())))
+    fast = pipe.answer_many(state, qs)
+    ref = pipe.set_fast(False).answer_many(state, qs)
+    assert torch.allclose(fast, ref, atol=1e-5), (fast - ref).abs().max()
+    assert not torch.allclose(fast, plain, atol=1e-3)
+    for bad in ((1.0,) * (k - 1), (0.0,) + (1.0,) * (k - 1)):
+        with pytest.raises(ValueError, match="class_weights"):
+            Pipeline(pipe.encoder, pipe.memory_model, pipe.lingunet, pipe.question_encoder,
+                     replace(pipe.cfg, class_weights=bad))  # fmt: skip
+        with pytest.raises(ValueError, match="class_weights"):
+            reweigh_classes(plain_map, bad)
+
+
 def _without_evidence(pipe: Pipeline):
     """An empty memory as a pipeline without class evidence makes it (an older memory)."""
     from models.memory import SceneMemory
