@@ -7,9 +7,11 @@ import pytest
 from models.evaluate import evaluate, tour_files
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
-# measured with these very settings for the shipped weights (session 24's: session 23's with
-# the answers reading the decoder's map blended with the class evidence): Ours+temporal 0.337,
-# SMNetDecoder 0.273 over the 39 questions of test houses 1000 and 1001 (session 23's weights,
+# measured with these very settings for the shipped weights (session 25's: session 24's with
+# the class weights that calibrate fitted on 800-frame val tours): Ours+temporal 0.301,
+# SMNetDecoder 0.273 over the 39 questions of test houses 1000 and 1001 (session 24's, the
+# answers reading the decoder's map blended with the class evidence, 0.337 and 0.273, better
+# here though worse over Table 1's 97 questions; session 23's weights,
 # with the encoder's test-time mirroring, 0.320 and 0.274; session 22's 0.311 and 0.274,
 # session 20's 0.297 and 0.269; two houses
 # since session 20: session 19's weights
