@@ -99,6 +99,11 @@ def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
                     mask_scores(p, g, seen).iou for p, g in zip(pred, truth, strict=True)
                 )
         print(f"scored {tour.name}", flush=True)
+    write_table(scores, types, tours, out)
+
+
+def write_table(scores: dict[str, list[float]], types: list[str], tours: list[str], out: str):
+    """Print and write each key's mean IoU in percent: all, then by question type."""
     kinds = np.array(types)
     table = {}
     for key, v in scores.items():

@@ -5,7 +5,7 @@
 Same cache and scoring as `probe_class_evidence.py` (Ours+temporal's head: its LingUNet, decoder
 prior and instance timing, on the blend ``(1 - w) * decoder + w * evidence`` at the shipped w),
 with these variants of the blend:
-- ``base``: as shipped;
+- ``base``: that blend without class weights (as session 24 shipped it);
 - ``smooth k``: the blend averaged over each cell's k x k neighbourhood of observed cells
   (a masked box filter), before the prior and the decoded labels are taken from it;
 - ``evsmooth k``: the evidence alone so averaged, then blended;
@@ -16,7 +16,6 @@ Prints and writes the mean top-down IoU in percent (all, spatial, first, last) o
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from models.metrics import mask_scores, to_grid
 from models.question import question_category_ids
 
 sys.path.insert(0, str(Path(__file__).parent))
-from probe_class_evidence import ingested
+from probe_class_evidence import ingested, write_table
 
 THRESHOLDS = (0.25, 0.3, 0.35, 0.4)
 
@@ -90,16 +89,7 @@ def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
                     mask_scores(p, g, seen).iou for p, g in zip(pred, truth, strict=True)
                 )
         print(f"scored {tour.name}", flush=True)
-    kinds = np.array(types)
-    table = {}
-    for key, v in scores.items():
-        v = np.array(v)
-        table[key] = [round(100 * float(v.mean()), 2)] + [
-            round(100 * float(v[kinds == k].mean()), 2) for k in E.QUESTION_TYPES
-        ]
-        print(key, table[key])
-    Path(out).write_text(json.dumps({"questions": len(types), "tours": tours, "iou": table},
-                                    indent=1))  # fmt: skip
+    write_table(scores, types, tours, out)
 
 
 if __name__ == "__main__":
