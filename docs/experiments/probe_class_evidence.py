@@ -54,6 +54,25 @@ def ingested(models, tour: Path, cache: Path):
     return ing
 
 
+def tour_parts(models, head, ing):
+    """One ingested tour's (ground truth's observed cells, each answer's cells on them, the
+    memory's observed cells, the decoder's class probabilities (1, K, R, Cc), the normalised
+    evidence, the questions' category ids, and Ours+temporal's logits without the prior: the
+    blend's a * own + c)."""
+    state, gt, texts = ing.state, ing.gt, ing.texts
+    seen = gt.observed_map.astype(bool)
+    truth = [np.isin(gt.instance_map, a) & seen for a in ing.answers]
+    obs = state.observed_map()
+    mm = models.ingest.memory_model
+    dec = mm.class_probs(mm.decoder_input(state), obs).float()
+    x = E._map_input(head, state, state.temporal_map)
+    q = ing.q_emb[Method.OURS_TEMPORAL]
+    zero = torch.zeros(len(texts), *obs.shape)
+    own = torch.cat([head.lingunet.answer_batch(x, q[i : i + 4], zero[i : i + 4])
+                     for i in range(0, len(q), 4)])  # fmt: skip
+    return seen, truth, obs, dec, state.evidence_probs(), question_category_ids(texts), own
+
+
 @torch.no_grad()
 def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
     cache = Path(cache_dir)
@@ -70,18 +89,7 @@ def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
         ing = ingested(models, tour, cache)
         state, gt, texts = ing.state, ing.gt, ing.texts
         types += [q["type"] for q in gt.questions]
-        seen = gt.observed_map.astype(bool)
-        truth = [np.isin(gt.instance_map, a) & seen for a in ing.answers]
-        obs = state.observed_map()
-        mm = models.ingest.memory_model
-        dec = mm.class_probs(mm.decoder_input(state), obs)  # (1, K, R, Cc)
-        ev = state.evidence_probs()
-        cats = question_category_ids(texts)
-        x = E._map_input(head, state, state.temporal_map)
-        q = ing.q_emb[Method.OURS_TEMPORAL]
-        zero = torch.zeros(len(texts), *obs.shape)
-        own = torch.cat([head.lingunet.answer_batch(x, q[i : i + 4], zero[i : i + 4])
-                         for i in range(0, len(q), 4)])  # fmt: skip  # a * own + c
+        seen, truth, obs, dec, ev, cats, own = tour_parts(models, head, ing)
         for w in SHARES:
             blend = (1 - w) * dec + w * ev
             labels = blend[0].argmax(0) * obs

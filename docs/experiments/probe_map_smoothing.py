@@ -19,7 +19,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -27,10 +26,9 @@ from models import evaluate as E
 from models._evalmodels import Method, load_models
 from models.lingunet import decoder_prior_logits
 from models.metrics import mask_scores, to_grid
-from models.question import question_category_ids
 
 sys.path.insert(0, str(Path(__file__).parent))
-from probe_class_evidence import ingested, write_table
+from probe_class_evidence import ingested, tour_parts, write_table
 
 THRESHOLDS = (0.25, 0.3, 0.35, 0.4)
 
@@ -58,18 +56,7 @@ def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
         ing = ingested(models, tour, cache)
         state, gt, texts = ing.state, ing.gt, ing.texts
         types += [q["type"] for q in gt.questions]
-        seen = gt.observed_map.astype(bool)
-        truth = [np.isin(gt.instance_map, a) & seen for a in ing.answers]
-        obs = state.observed_map()
-        mm = models.ingest.memory_model
-        dec = mm.class_probs(mm.decoder_input(state), obs).float()
-        ev = state.evidence_probs()
-        cats = question_category_ids(texts)
-        x = E._map_input(head, state, state.temporal_map)
-        q = ing.q_emb[Method.OURS_TEMPORAL]
-        zero = torch.zeros(len(texts), *obs.shape)
-        own = torch.cat([head.lingunet.answer_batch(x, q[i : i + 4], zero[i : i + 4])
-                         for i in range(0, len(q), 4)])  # fmt: skip  # a * own + c
+        seen, truth, obs, dec, ev, cats, own = tour_parts(models, head, ing)
         base = (1 - w) * dec + w * ev
         variants = {"base": (base, 1.0)}
         for k in (3, 5):
