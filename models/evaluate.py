@@ -53,6 +53,7 @@ from models.metrics import (
     QuestionScores,
     answer_pixels,
     mask_scores,
+    mean_sem,
     score_tour,
     summarise,
     to_grid,
@@ -64,6 +65,7 @@ from models.pipeline import (
     Pipeline,
     blended_map,
     reweigh_classes,
+    spatial_scales,
 )
 from models.pose_noise import PoseNoise
 from models.question import QuestionEncoder, parse_question, question_category_ids
@@ -638,6 +640,7 @@ class _FitTour:
     seen: torch.Tensor  # (R, Cc) bool, the ground truth's observed cells there
     truth: torch.Tensor  # (Q, R, Cc) bool
     n_truth: np.ndarray  # (Q,) each answer's cells on the whole ground-truth grid
+    spatial: torch.Tensor  # (Q,) bool, the spatial questions
 
 
 @torch.no_grad()
@@ -658,20 +661,28 @@ def _fit_tour(ing: _Ingested, head: Pipeline, method: Method) -> _FitTour:
         torch.from_numpy(to_grid(seen, gt.geom, state.geom)),
         torch.from_numpy(np.stack([to_grid(t, gt.geom, state.geom) for t in truth])),
         np.array([int(t.sum()) for t in truth]),
+        spatial_scales(ing.texts, 0.0) == 0.0,
     )  # fmt: skip
 
 
 @torch.no_grad()
 def _fit_ious(
-    tours: Sequence[_FitTour], head: Pipeline, weights: Sequence[float], thresholds: Sequence[float]
+    tours: Sequence[_FitTour],
+    head: Pipeline,
+    weights: Sequence[float],
+    thresholds: Sequence[float],
+    spatial_prior: float | None = None,
 ) -> np.ndarray:
     """(len(thresholds),) the head's mean top-down IoU over the tours' questions with its
-    map's ``class_weights`` set to ``weights``, as `Pipeline.answer_many` answers."""
+    map's ``class_weights`` set to ``weights`` and its ``spatial_prior`` (None: the head's
+    own), as `Pipeline.answer_many` answers."""
     b = float(head.lingunet.prior_mix[1])
+    s = head.cfg.spatial_prior if spatial_prior is None else spatial_prior
     total, n = np.zeros(len(thresholds)), 0
     for t in tours:
         m = reweigh_classes(t.blend, weights)
-        logits = t.own + b * decoder_prior_logits(m)[t.cats]
+        scale = torch.where(t.spatial, s, 1.0)[:, None, None]
+        logits = t.own + b * scale * decoder_prior_logits(m)[t.cats]
         obs = t.observed.float()
         if head.uses_timing:
             labels = m[0].argmax(0) * t.observed
@@ -695,18 +706,20 @@ def fit_class_weights(
     thresholds: Sequence[float] = (0.2, 0.25, 0.3, 0.35, 0.4),
     factors: Sequence[float] = CLASS_WEIGHT_FACTORS,
     rounds: int = CLASS_WEIGHT_ROUNDS,
+    parts: Sequence[_FitTour] | None = None,
 ) -> dict[str, Any]:
     """`PipelineConfig.class_weights` for a decoder-prior head, fitted on ingested (val) tours:
     coordinate ascent from all 1, each class in turn (void first) trying its weight times each
     of ``factors``, a change kept only when it raises the best mean top-down IoU over
     ``thresholds``, ``rounds`` passes. The head's other settings (prior weight, timing weight)
     as they are now. Returns {"class_weights", "threshold" (the best with them), "iou",
-    "iou_before" (all weights 1, at its best threshold), "trace" [[class, weight, iou], ...]}."""
+    "iou_before" (all weights 1, at its best threshold), "trace" [[class, weight, iou], ...]}.
+    ``parts``: the tours' `_fit_tour`, when already made."""
     head = models.heads[method]
     if not _has_prior(head):
         raise ValueError(f"{method.value} has no decoder prior: no class weights to fit")
     k = head.memory_model.config.num_classes
-    tours = [_fit_tour(ing, head, method) for ing in ingested]
+    tours = parts if parts is not None else [_fit_tour(ing, head, method) for ing in ingested]
     weights = [1.0] * k
     ious = _fit_ious(tours, head, weights, thresholds)
     before, best = float(ious.max()), float(ious.max())
@@ -726,6 +739,48 @@ def fit_class_weights(
     t_best = thresholds[max(range(len(thresholds)), key=tie)]
     return {"class_weights": [round(w, 4) for w in weights], "threshold": float(t_best),
             "iou": round(best, 4), "iou_before": round(before, 4), "trace": trace}  # fmt: skip
+
+
+# the multiples of the decoder prior on spatial questions `fit_spatial_prior` tries
+SPATIAL_PRIORS = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
+
+
+@torch.no_grad()
+def fit_spatial_prior(
+    ingested: Sequence[_Ingested],
+    models: Models,
+    method: Method = Method.OURS_TEMPORAL,
+    thresholds: Sequence[float] = (0.2, 0.25, 0.3, 0.35, 0.4),
+    priors: Sequence[float] = SPATIAL_PRIORS,
+    parts: Sequence[_FitTour] | None = None,
+) -> dict[str, Any]:
+    """`PipelineConfig.spatial_prior` for a decoder-prior head, chosen on ingested (val) tours:
+    each of ``priors`` with the head's other settings as they are now (class weights
+    included), the one whose best mean top-down IoU over ``thresholds`` is highest (ties: the
+    one nearer 1). Returns {"spatial_prior", "threshold" (the best with it), "iou",
+    "iou_before" (1, at its best threshold), "iou_by_prior" {prior: {threshold: IoU}}}."""
+    head = models.heads[method]
+    if not _has_prior(head):
+        raise ValueError(f"{method.value} has no decoder prior: no spatial prior to fit")
+    tours = parts if parts is not None else [_fit_tour(ing, head, method) for ing in ingested]
+    w = head.cfg.class_weights or [1.0] * head.memory_model.config.num_classes
+    by = {s: _fit_ious(tours, head, w, thresholds, s) for s in priors}
+    s_best = max(priors, key=lambda s: (by[s].max(), -abs(s - 1.0)))
+    ious = by[s_best]
+    tie = lambda i: (ious[i], -abs(thresholds[i] - 0.5))  # noqa: E731
+    t_best = thresholds[max(range(len(thresholds)), key=tie)]
+    log.info("spatial prior %g: IoU %.4f (1: %.4f)", s_best, ious.max(), by.get(1.0, ious).max())
+    return {"spatial_prior": float(s_best), "threshold": float(t_best),
+            "iou": round(float(ious.max()), 4),
+            "iou_before": round(float(_fit_ious(tours, head, w, thresholds, 1.0).max()), 4),
+            "iou_by_prior": {f"{s:g}": {f"{t:g}": round(float(v), 4)
+                                        for t, v in zip(thresholds, by[s], strict=True)}
+                             for s in priors}}  # fmt: skip
+
+
+def set_spatial_prior(pipe: Pipeline, spatial_prior: float) -> None:
+    """Set a pipeline's ``spatial_prior`` (`PipelineConfig`)."""
+    pipe.cfg = dataclasses.replace(pipe.cfg, spatial_prior=float(spatial_prior))
 
 
 def set_class_weights(pipe: Pipeline, weights: Sequence[float]) -> None:
@@ -829,6 +884,8 @@ def evaluate(
             },
             "wall_s": round(timer.seconds.get(m, 0.0), 2),
         }
+    paired = {f"{a.value} - {b.value}": _paired(results[a], results[b])
+              for a, b in PAIRED if a in results and b in results}  # fmt: skip
     return {
         "houses": len(tours),
         "questions": n_questions,
@@ -842,7 +899,33 @@ def evaluate(
         "wall_s": round(time.perf_counter() - t0, 2),
         "cpu_s": round(time.process_time() - c0, 2),
         "methods": out,
+        "paired": paired,
     }
+
+
+# the methods `evaluate` compares question by question (the targets' comparisons)
+PAIRED = (
+    (Method.OURS_TEMPORAL, Method.OURS),
+    (Method.OURS_TEMPORAL, Method.SMNET_DECODER),
+)
+
+
+def _paired(a: Sequence[QuestionScores], b: Sequence[QuestionScores]) -> dict[str, Any]:
+    """Two methods' top-down IoU on the same questions, question by question: for all the
+    questions and for each type, ``{"diff": mean of a - b, "diff_sem": its standard error,
+    "wins", "losses", "n"}`` (wins / losses: questions where a's IoU is higher / lower by more
+    than 1e-9). The paired standard error is much smaller than either method's own where the
+    two answer alike, so it says whether a difference is more than the questions' sampling."""
+    out: dict[str, Any] = {}
+    for t in ("all", *QUESTION_TYPES):
+        d = [x.topdown.iou - y.topdown.iou for x, y in zip(a, b, strict=True)
+             if t == "all" or x.type == t]  # fmt: skip
+        mean, sem = mean_sem(d)
+        out[t] = {"diff": None if np.isnan(mean) else mean,
+                  "diff_sem": None if np.isnan(sem) else sem,
+                  "wins": int(sum(v > 1e-9 for v in d)), "losses": int(sum(v < -1e-9 for v in d)),
+                  "n": len(d)}  # fmt: skip
+    return out
 
 
 @torch.no_grad()
@@ -862,6 +945,7 @@ def calibrate(
     prior_weights: Sequence[float] = PRIOR_WEIGHTS,
     timing_weights: Sequence[float] = TIMING_WEIGHTS,
     class_weights: bool = True,
+    spatial_prior: bool = False,
 ) -> dict[str, Any]:
     """Answer thresholds chosen on whole (val) tours: the mean top-down IoU of each method at
     each threshold, and the best; written to ``weights/thresholds.json`` (and ``pipeline.json``
@@ -873,13 +957,24 @@ def calibrate(
     {r: {d: {threshold: IoU}}}; ``best_timing``, written to ``pipeline.json`` by
     `write_timing_weight`). Then, with ``class_weights``, Ours+temporal's map's class weights
     fitted with its threshold (`fit_class_weights`; ``class_weights`` in the result, written
-    by `write_class_weights`), shared by Ours, whose threshold is chosen again with them
-    (``iou_ours_class_weights``). Then, with all those chosen, each method's threshold for its
+    by `write_class_weights`); then, with ``spatial_prior`` (off by default: on held-out
+    houses it did not pay, docs/models.md "Session 26"), its decoder prior's multiple on
+    spatial questions (`fit_spatial_prior`; ``spatial_prior``, written by
+    `write_spatial_prior`). Both are shared by Ours, whose threshold is chosen again with them
+    (``iou_ours_class_weights``). What is fitted starts from neutral (no class weights, a
+    spatial prior of 1), so calibrating calibrated weights fits the same again; what is not
+    is kept as the weights have it. Then, with all those chosen, each method's threshold for its
     egocentric answers, on the val frames' answer pixels (``iou_egocentric``, mean over the
     questions with egocentric frames; ``best_egocentric``). Each tour is read and ingested
     once."""
     models = load_models(weights)
     _channels_last(models)
+    for m in (Method.OURS, Method.OURS_TEMPORAL):
+        if isinstance(models.heads.get(m), Pipeline):
+            if class_weights:
+                set_class_weights(models.heads[m], ())
+            if spatial_prior:
+                set_spatial_prior(models.heads[m], 1.0)
     run = [Method(m) for m in methods if Method(m) in models.heads]
     cfg, timer = EvalConfig(), _Timer()
     ingested = [ing for path in tours
@@ -937,22 +1032,31 @@ def calibrate(
     for m, d in best_timing.items():
         set_timing_weight(models.heads[Method(m)], d)
     ot = Method.OURS_TEMPORAL
-    if class_weights and ot in run and _has_prior(models.heads[ot]):
-        fit = fit_class_weights(ingested, models, Method.OURS_TEMPORAL, thresholds)
+    fits = (class_weights or spatial_prior) and ot in run and _has_prior(models.heads[ot])
+    if fits:
+        parts = [_fit_tour(ing, models.heads[ot], ot) for ing in ingested]
+        ours = [m for m in (Method.OURS, ot) if isinstance(models.heads.get(m), Pipeline)]
+    if fits and class_weights:
+        fit = fit_class_weights(ingested, models, ot, thresholds, parts=parts)
         out["class_weights"] = fit
-        best[Method.OURS_TEMPORAL.value] = fit["threshold"]
-        for m in (Method.OURS, Method.OURS_TEMPORAL):
-            if isinstance(models.heads.get(m), Pipeline):
-                set_class_weights(models.heads[m], fit["class_weights"])
-        if Method.OURS in run:  # Ours answers from the same map: its threshold again
-            got: dict[float, list[float]] = {}
-            for ing in ingested:
-                for t, per in _sweep_topdown(ing, models, [Method.OURS], cfg, timer,
-                                             thresholds).items():  # fmt: skip
-                    got.setdefault(t, []).extend(per[Method.OURS])
-            v = {f"{t:g}": round(float(np.mean(x)), 4) for t, x in got.items()}
-            out["iou_ours_class_weights"] = v
-            best[Method.OURS.value] = float(max(v, key=lambda k: (v[k], tie(k))))
+        best[ot.value] = fit["threshold"]
+        for m in ours:
+            set_class_weights(models.heads[m], fit["class_weights"])
+    if fits and spatial_prior:
+        fit = fit_spatial_prior(ingested, models, ot, thresholds, parts=parts)
+        out["spatial_prior"] = fit
+        best[ot.value] = fit["threshold"]
+        for m in ours:
+            set_spatial_prior(models.heads[m], fit["spatial_prior"])
+    if fits and Method.OURS in run:  # Ours answers from the same map: its threshold again
+        got: dict[float, list[float]] = {}
+        for ing in ingested:
+            for t, per in _sweep_topdown(ing, models, [Method.OURS], cfg, timer,
+                                         thresholds).items():  # fmt: skip
+                got.setdefault(t, []).extend(per[Method.OURS])
+        v = {f"{t:g}": round(float(np.mean(x)), 4) for t, x in got.items()}
+        out["iou_ours_class_weights"] = v
+        best[Method.OURS.value] = float(max(v, key=lambda k: (v[k], tie(k))))
     ego: dict[Method, dict[float, list[float]]] = {}
     for ing in ingested:
         for t, per in _sweep_egocentric(ing, models, run, cfg, timer, thresholds,
@@ -991,6 +1095,17 @@ def write_class_weights(weights: str | Path, fit: dict[str, Any] | None) -> None
         return
     cfg = json.loads(path.read_text())
     cfg["class_weights"] = list(fit["class_weights"])
+    path.write_text(json.dumps(cfg, indent=1))
+
+
+def write_spatial_prior(weights: str | Path, fit: dict[str, Any] | None) -> None:
+    """Store the chosen spatial prior (`calibrate`'s ``spatial_prior``, `fit_spatial_prior`)
+    as ``spatial_prior`` in the weights' ``pipeline.json``."""
+    path = Path(weights) / PIPELINE_FILE
+    if not fit or not path.is_file():
+        return
+    cfg = json.loads(path.read_text())
+    cfg["spatial_prior"] = float(fit["spatial_prior"])
     path.write_text(json.dumps(cfg, indent=1))
 
 
@@ -1056,4 +1171,13 @@ def format_table(result: dict[str, Any]) -> str:
         if "skipped" not in r:
             cells = [_cell(r["by_type"][t], k) for t in QUESTION_TYPES for k in keys]
             lines.append(f"{name:{w}}" + "".join(f"{c:>14}" for c in cells))
+    pairs = result.get("paired") or {}
+    if pairs:
+        w2 = max(len(p) for p in pairs) + 2
+        lines += ["", "top-down IoU, question by question (difference, wins / losses)",
+                  f"{'':{w2}}" + "".join(f"{t:>24}" for t in ("all", *QUESTION_TYPES))]  # fmt: skip
+        for name, by in pairs.items():
+            cells = [f"{_cell({'d': v['diff'], 'd_sem': v['diff_sem']}, 'd')} "
+                     f"{v['wins']}/{v['losses']}" for v in by.values()]  # fmt: skip
+            lines.append(f"{name:{w2}}" + "".join(f"{c:>24}" for c in cells))
     return "\n".join(lines)

@@ -165,6 +165,13 @@ class PipelineConfig:
     # cells for objects). Empty: none. Fitted by `emqa calibrate`
     # (`models.evaluate.fit_class_weights`)
     class_weights: tuple[float, ...] = ()
+    # the decoder prior's weight on spatial questions, as a multiple of its weight on first /
+    # last ones (`Pipeline.answer_priors`): a spatial question's answer is every cell of its
+    # category, which the decoded map says, while a first / last one is one instance of them,
+    # which the head and the timing choose. Fitted by `emqa calibrate --spatial-prior`
+    # (`models.evaluate.fit_spatial_prior`); not shipped (1): the multiple that val chose
+    # lowered held-out IoU (docs/models.md, "Session 26")
+    spatial_prior: float = 1.0
 
     @property
     def egocentric_answer_threshold(self) -> float:
@@ -212,6 +219,13 @@ def blended_map(
         ev = state.evidence_probs(box)
         m = ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
     return reweigh_classes(m, class_weights) if len(class_weights) else m
+
+
+def spatial_scales(questions: Sequence[str], spatial_prior: float) -> torch.Tensor:
+    """(Q,) float32 each question's multiple of the decoder prior: ``spatial_prior`` for the
+    spatial questions, 1 for first / last ones (`PipelineConfig.spatial_prior`)."""
+    return torch.tensor([spatial_prior if parse_question(q).type is QuestionType.SPATIAL else 1.0
+                         for q in questions])  # fmt: skip
 
 
 def reweigh_classes(probs: torch.Tensor, class_weights: Sequence[float]) -> torch.Tensor:
@@ -286,6 +300,8 @@ class Pipeline:
         if cw and (len(cw) != mem.num_classes or min(cw) <= 0):
             raise ValueError(f"class_weights must be {mem.num_classes} positive numbers (void "
                              f"first), got {list(cw)}")  # fmt: skip
+        if not cfg.spatial_prior >= 0:  # NaN too
+            raise ValueError(f"spatial_prior must be a number >= 0, got {cfg.spatial_prior}")
         self.encoder = encoder.eval()
         self.memory_model = memory_model.eval()
         self.lingunet = lingunet.eval()
@@ -485,12 +501,16 @@ class Pipeline:
     def answer_priors(self, log_odds: torch.Tensor | None, questions: list[str]):
         """(Q, rows, cols) float32 each question's prior for a LingUNet with
         ``decoder_prior``: its category's row of ``log_odds`` (K, rows, cols),
-        `decoder_prior_logits` of the decoded map; None for a LingUNet without one."""
+        `decoder_prior_logits` of the decoded map, times ``spatial_prior`` for the spatial
+        questions; None for a LingUNet without one."""
         if not self.lingunet.config.decoder_prior:
             return None
         if log_odds is None:
             raise ValueError("a LingUNet with a decoder prior needs the decoded map")
-        return log_odds[question_category_ids(questions)].float()
+        prior = log_odds[question_category_ids(questions)].float()
+        if self.cfg.spatial_prior != 1.0:
+            prior = prior * spatial_scales(questions, self.cfg.spatial_prior)[:, None, None]
+        return prior
 
     @property
     def uses_timing(self) -> bool:

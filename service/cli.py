@@ -134,6 +134,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         tour_files,
         write_class_weights,
         write_prior_weights,
+        write_spatial_prior,
         write_thresholds,
         write_timing_weight,
     )
@@ -145,15 +146,17 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
                            progress=progress)  # fmt: skip
         result = calibrate(tours, weights, progress=progress,
-                           class_weights=not args.no_class_weights)  # fmt: skip
+                           class_weights=not args.no_class_weights,
+                           spatial_prior=args.spatial_prior)  # fmt: skip
     print(json.dumps(result, indent=1))
     if args.write:
         write_thresholds(weights, result["best"], result.get("best_egocentric"))
         write_prior_weights(weights, result.get("best_blend", {}))
         write_timing_weight(weights, result.get("best_timing", {}))
         write_class_weights(weights, result.get("class_weights"))
-        sys.stderr.write(f"wrote the thresholds (decoder-prior, timing and class weights) to "
-                         f"{weights}\n")  # fmt: skip
+        write_spatial_prior(weights, result.get("spatial_prior"))
+        sys.stderr.write(f"wrote the thresholds (decoder-prior, timing and class weights, "
+                         f"spatial prior) to {weights}\n")  # fmt: skip
     return 0
 
 
@@ -701,6 +704,12 @@ def _parser() -> argparse.ArgumentParser:
         "--no-class-weights",
         action="store_true",
         help="do not fit the answer map's class weights (keep those stored)",
+    )
+    cal.add_argument(
+        "--spatial-prior",
+        action="store_true",
+        help="also fit the decoder prior's multiple on spatial questions (not shipped: it did "
+        "not carry over to held-out houses, docs/models.md)",
     )
     cal.set_defaults(func=_cmd_calibrate)
 

@@ -14,10 +14,19 @@ import torch
 from models._evalmodels import RandomSizes
 from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode
 from models.encoder import RGBDEncoder
-from models.evaluate import Method, _egobuffer_answers, _ingest, _map_input, evaluate
+from models.evaluate import (
+    Method,
+    _egobuffer_answers,
+    _ingest,
+    _map_input,
+    _paired,
+    evaluate,
+    format_table,
+)
 from models.metrics import (
     EgoSampling,
     MaskScores,
+    QuestionScores,
     mask_scores,
     mean_sem,
     pick_frames,
@@ -189,6 +198,30 @@ def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
         for block in blocks:
             for key in ("iou", "iou_sem", "recall", "recall_sem", "precision", "precision_sem"):
                 assert 0.0 <= block[key] <= 1.0, (name, key, block[key])
+    # the paired comparisons, question by question, of the same per-question IoUs
+    pair = r["paired"]["Ours+temporal - Ours"]
+    assert list(r["paired"]) == ["Ours+temporal - Ours", "Ours+temporal - SMNetDecoder"]
+    assert pair["all"]["n"] == r["questions"]
+    a, b = r["methods"]["Ours+temporal"]["topdown"], r["methods"]["Ours"]["topdown"]
+    assert pair["all"]["diff"] == pytest.approx(a["iou"] - b["iou"])
+    assert pair["all"]["wins"] + pair["all"]["losses"] <= r["questions"]
+    assert "question by question" in format_table(r)
+
+
+def test_paired_differences_by_hand() -> None:
+    """test that the paired comparison is the mean and s.e. of per-question differences, by
+    type, with wins and losses counted."""
+    s = lambda t, iou: QuestionScores(t, MaskScores(iou, 0.0, 0.0), None)  # noqa: E731
+    a = [s("spatial", 0.5), s("spatial", 0.7), s("first", 0.4), s("last", 0.2)]
+    b = [s("spatial", 0.4), s("spatial", 0.7), s("first", 0.1), s("last", 0.3)]
+    got = _paired(a, b)
+    mean, sem = mean_sem([0.1, 0.0, 0.3, -0.1])
+    assert (got["all"]["diff"], got["all"]["diff_sem"]) == pytest.approx((mean, sem))
+    assert (got["all"]["wins"], got["all"]["losses"], got["all"]["n"]) == (2, 1, 4)
+    assert got["spatial"]["diff"] == pytest.approx(0.05) and got["spatial"]["wins"] == 1
+    assert got["first"] == {"diff": pytest.approx(0.3), "diff_sem": 0.0, "wins": 1, "losses": 0,
+                            "n": 1}  # fmt: skip
+    assert _paired(a[:1], b[:1])["last"]["diff"] is None
 
 
 def test_evaluate_skips_methods_without_weights(tiny_tour, tmp_path) -> None:
@@ -245,8 +278,9 @@ def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, 
     assert json.loads((tmp_path / "pipeline.json").read_text())["answer_threshold"] == 0.7
 
 
-def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(tiny_tour,
-                                                                           tmp_path) -> None:
+def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(
+    tiny_tour, tmp_path
+) -> None:
     """test that with prior_weights the sweep also scores each (threshold, ratio) for the heads
     with a decoder prior only, that the ratio changes their answers and is undone afterwards,
     and that write_prior_weights stores a chosen ratio in the head's checkpoint."""
@@ -274,8 +308,9 @@ def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(tiny
     assert torch.equal(LingUNet.from_checkpoint(tmp_path / "lingunet.safetensors").prior_mix, mix)
 
 
-def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(tiny_tour,
-                                                                        tmp_path) -> None:
+def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(
+    tiny_tour, tmp_path
+) -> None:
     """test that with timing_weights the sweep scores each (threshold, prior weight, timing
     weight) for the decoder-prior head with temporal features only (the blend as loaded too),
     that it restores the pipeline's config, and that calibrate's choice is written to
@@ -363,8 +398,68 @@ def test_the_class_weight_fit_scores_as_evaluate_does_and_is_written(tiny_tour, 
     assert Pipeline.from_dir(tmp_path / "w").cfg.class_weights == tuple(w)
 
 
-def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(tiny_tour,
-                                                                       tmp_path) -> None:
+def test_the_spatial_prior_fit_scores_as_evaluate_does_and_is_written(tiny_tour, tmp_path) -> None:
+    """test that a spatial prior is scored by the fit exactly as `evaluate`'s sweep scores the
+    head with it set (with class weights too), that it moves the spatial questions' answers
+    only, that the fit picks the best of those it tries, and that write_spatial_prior stores
+    it where the pipeline reads it."""
+    from models._evalmodels import load_models
+    from models.evaluate import (
+        EvalConfig,
+        _fit_ious,
+        _fit_tour,
+        _ingest_tour,
+        _sweep_topdown,
+        _Timer,
+        fit_spatial_prior,
+        set_class_weights,
+        set_spatial_prior,
+        write_spatial_prior,
+    )
+    from models.lingunet import LingUNet
+    from models.pipeline import Pipeline
+
+    torch.manual_seed(4)
+    models = load_models(None, random_init=True, sizes=TINY_SIZES)
+    ot = Method.OURS_TEMPORAL
+    head = models.heads[ot]
+    head.lingunet = LingUNet(replace(head.lingunet.config, decoder_prior=True)).eval()
+    head.lingunet.prior_mix.data = torch.tensor([1.0, 1.0, 4.0])  # answers near 0.5
+    head.cfg = replace(head.cfg, instance_timing=50.0)
+    ing = _ingest_tour(tiny_tour, models, [ot], EvalConfig(), _Timer())
+    types = [q["type"] for q in ing.gt.questions]
+    assert "spatial" in types and set(types) - {"spatial"}
+    k = head.memory_model.config.num_classes
+    w = [0.5] + [1.0 + 0.1 * c for c in range(1, k)]
+    thresholds = (0.3, 0.5, 0.7)
+    part = _fit_tour(ing, head, ot)
+    fast = _fit_ious([part], head, w, thresholds, 3.0)
+    set_class_weights(head, w)
+    with torch.no_grad():
+        plain = head.answer_many(ing.state, ing.texts)
+        set_spatial_prior(head, 3.0)
+        scaled = head.answer_many(ing.state, ing.texts)
+        swept = _sweep_topdown(ing, models, [ot], EvalConfig(), _Timer(), thresholds)
+    assert fast == pytest.approx([np.mean(swept[t][ot]) for t in thresholds], abs=1e-9)
+    spatial = torch.tensor([t == "spatial" for t in types])
+    assert torch.equal(plain[~spatial], scaled[~spatial])
+    assert not torch.allclose(plain[spatial], scaled[spatial])
+    set_spatial_prior(head, 1.0)
+    fit = fit_spatial_prior([ing], models, ot, thresholds, priors=(1.0, 3.0), parts=[part])
+    best = max(max(v.values()) for v in fit["iou_by_prior"].values())
+    assert fit["spatial_prior"] in (1.0, 3.0) and fit["iou"] == pytest.approx(best, abs=1e-4)
+    assert fit["threshold"] in thresholds and fit["iou"] >= fit["iou_before"]
+    with pytest.raises(ValueError, match="spatial_prior"):
+        Pipeline(head.encoder, head.memory_model, head.lingunet, head.question_encoder,
+                 replace(head.cfg, spatial_prior=float("nan")))  # fmt: skip
+    head.save_dir(tmp_path)
+    write_spatial_prior(tmp_path, {"spatial_prior": 2.5})
+    assert Pipeline.from_dir(tmp_path).cfg.spatial_prior == 2.5
+
+
+def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(
+    tiny_tour, tmp_path
+) -> None:
     """test that calibrate scores egocentric answers at each threshold and picks the best,
     that write_thresholds stores it where load_models and the pipeline read it, and that
     evaluate then scores egocentric answers at it and top-down ones at their own threshold
