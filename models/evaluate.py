@@ -666,6 +666,36 @@ def _fit_tour(ing: _Ingested, head: Pipeline, method: Method) -> _FitTour:
 
 
 @torch.no_grad()
+def _fit_question_ious(
+    t: _FitTour,
+    head: Pipeline,
+    weights: Sequence[float],
+    thresholds: Sequence[float],
+    spatial_prior: float | None = None,
+) -> np.ndarray:
+    """(len(thresholds), Q) the top-down IoU of each of one tour's questions, the head's map's
+    ``class_weights`` set to ``weights`` and its ``spatial_prior`` (None: the head's own), as
+    `Pipeline.answer_many` answers."""
+    b = float(head.lingunet.prior_mix[1])
+    s = head.cfg.spatial_prior if spatial_prior is None else spatial_prior
+    m = reweigh_classes(t.blend, weights)
+    scale = torch.where(t.spatial, s, 1.0)[:, None, None]
+    logits = t.own + b * scale * decoder_prior_logits(m)[t.cats]
+    obs = t.observed.float()
+    if head.uses_timing:
+        labels = m[0].argmax(0) * t.observed
+        logits = logits + head.timing_logits(t.state, t.texts, labels, None,
+                                             torch.sigmoid(logits) * obs)  # fmt: skip
+    probs = torch.sigmoid(logits) * obs
+    out = np.zeros((len(thresholds), len(t.texts)))
+    for k, thr in enumerate(thresholds):
+        p = (probs >= thr) & t.seen
+        inter = (p & t.truth).flatten(1).sum(1).numpy()
+        union = p.flatten(1).sum(1).numpy() + t.n_truth - inter
+        out[k] = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    return out
+
+
 def _fit_ious(
     tours: Sequence[_FitTour],
     head: Pipeline,
@@ -673,29 +703,10 @@ def _fit_ious(
     thresholds: Sequence[float],
     spatial_prior: float | None = None,
 ) -> np.ndarray:
-    """(len(thresholds),) the head's mean top-down IoU over the tours' questions with its
-    map's ``class_weights`` set to ``weights`` and its ``spatial_prior`` (None: the head's
-    own), as `Pipeline.answer_many` answers."""
-    b = float(head.lingunet.prior_mix[1])
-    s = head.cfg.spatial_prior if spatial_prior is None else spatial_prior
-    total, n = np.zeros(len(thresholds)), 0
-    for t in tours:
-        m = reweigh_classes(t.blend, weights)
-        scale = torch.where(t.spatial, s, 1.0)[:, None, None]
-        logits = t.own + b * scale * decoder_prior_logits(m)[t.cats]
-        obs = t.observed.float()
-        if head.uses_timing:
-            labels = m[0].argmax(0) * t.observed
-            logits = logits + head.timing_logits(t.state, t.texts, labels, None,
-                                                 torch.sigmoid(logits) * obs)  # fmt: skip
-        probs = torch.sigmoid(logits) * obs
-        for k, thr in enumerate(thresholds):
-            p = (probs >= thr) & t.seen
-            inter = (p & t.truth).flatten(1).sum(1).numpy()
-            union = p.flatten(1).sum(1).numpy() + t.n_truth - inter
-            total[k] += np.where(union > 0, inter / np.maximum(union, 1), 1.0).sum()
-        n += len(t.texts)
-    return total / max(n, 1)
+    """(len(thresholds),) the head's mean top-down IoU over the tours' questions
+    (`_fit_question_ious`)."""
+    per = [_fit_question_ious(t, head, weights, thresholds, spatial_prior) for t in tours]
+    return np.concatenate(per, axis=1).mean(1) if per else np.zeros(len(thresholds))
 
 
 @torch.no_grad()
@@ -1087,37 +1098,32 @@ def write_prior_weights(weights: str | Path, best_blend: dict[str, float | str])
         net.save_checkpoint(files[Method(m)])
 
 
+def _update_pipeline_json(weights: str | Path, **fields: Any) -> None:
+    """Set ``fields`` in the weights' ``pipeline.json``, when there is one."""
+    path = Path(weights) / PIPELINE_FILE
+    if path.is_file():
+        path.write_text(json.dumps(json.loads(path.read_text()) | fields, indent=1))
+
+
 def write_class_weights(weights: str | Path, fit: dict[str, Any] | None) -> None:
     """Store the fitted class weights (`calibrate`'s ``class_weights``, `fit_class_weights`)
     as ``class_weights`` in the weights' ``pipeline.json``."""
-    path = Path(weights) / PIPELINE_FILE
-    if not fit or not path.is_file():
-        return
-    cfg = json.loads(path.read_text())
-    cfg["class_weights"] = list(fit["class_weights"])
-    path.write_text(json.dumps(cfg, indent=1))
+    if fit:
+        _update_pipeline_json(weights, class_weights=list(fit["class_weights"]))
 
 
 def write_spatial_prior(weights: str | Path, fit: dict[str, Any] | None) -> None:
     """Store the chosen spatial prior (`calibrate`'s ``spatial_prior``, `fit_spatial_prior`)
     as ``spatial_prior`` in the weights' ``pipeline.json``."""
-    path = Path(weights) / PIPELINE_FILE
-    if not fit or not path.is_file():
-        return
-    cfg = json.loads(path.read_text())
-    cfg["spatial_prior"] = float(fit["spatial_prior"])
-    path.write_text(json.dumps(cfg, indent=1))
+    if fit:
+        _update_pipeline_json(weights, spatial_prior=float(fit["spatial_prior"]))
 
 
 def write_timing_weight(weights: str | Path, best_timing: dict[str, float]) -> None:
     """Store Ours+temporal's calibrated instance-timing weight (`calibrate`'s
     ``best_timing``) as ``instance_timing`` in the weights' ``pipeline.json``."""
-    path = Path(weights) / PIPELINE_FILE
-    if "Ours+temporal" not in best_timing or not path.is_file():
-        return
-    cfg = json.loads(path.read_text())
-    cfg["instance_timing"] = best_timing["Ours+temporal"]
-    path.write_text(json.dumps(cfg, indent=1))
+    if "Ours+temporal" in best_timing:
+        _update_pipeline_json(weights, instance_timing=best_timing["Ours+temporal"])
 
 
 def write_thresholds(

@@ -5,7 +5,7 @@
 Uses `probe_class_evidence.py`'s cache of ingested tours. For Ours and Ours+temporal with
 WEIGHTS' settings (class weights, timing, thresholds as calibrated), answers every question of
 the tours with each of `models.evaluate.SPATIAL_PRIORS` as `fit_spatial_prior` scores them
-(`_fit_tour`, `_fit_ious`' arithmetic, question by question) at each head's calibrated
+(`_fit_tour`, `_fit_question_ious`) at each head's calibrated
 threshold, and prints and writes the mean top-down IoU in percent by question type and the
 paired difference Ours+temporal - Ours (mean ± s.e. over questions) at each multiple.
 """
@@ -21,32 +21,12 @@ import torch
 
 from models import evaluate as E
 from models._evalmodels import Method, load_models
-from models.lingunet import decoder_prior_logits
 from models.metrics import mean_sem
-from models.pipeline import reweigh_classes
 
 sys.path.insert(0, str(Path(__file__).parent))
 from probe_class_evidence import ingested
 
 HEADS = (Method.OURS, Method.OURS_TEMPORAL)
-
-
-def question_ious(part: E._FitTour, head, spatial_prior: float, threshold: float) -> np.ndarray:
-    """(Q,) top-down IoU of each question of one tour, as `_fit_ious` scores a threshold."""
-    b = float(head.lingunet.prior_mix[1])
-    k = head.memory_model.config.num_classes
-    m = reweigh_classes(part.blend, head.cfg.class_weights or [1.0] * k)
-    scale = torch.where(part.spatial, spatial_prior, 1.0)[:, None, None]
-    logits = part.own + b * scale * decoder_prior_logits(m)[part.cats]
-    obs = part.observed.float()
-    if head.uses_timing:
-        labels = m[0].argmax(0) * part.observed
-        logits = logits + head.timing_logits(part.state, part.texts, labels, None,
-                                             torch.sigmoid(logits) * obs)  # fmt: skip
-    p = ((torch.sigmoid(logits) * obs) >= threshold) & part.seen
-    inter = (p & part.truth).flatten(1).sum(1).numpy()
-    union = p.flatten(1).sum(1).numpy() + part.n_truth - inter
-    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
 
 
 @torch.no_grad()
@@ -64,9 +44,10 @@ def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
             if m not in ing.q_emb:
                 ing.q_emb[m] = E._question_encoder(head).encode_texts(ing.texts)
             parts.append(E._fit_tour(ing, head, m))
+        w = head.cfg.class_weights or [1.0] * head.memory_model.config.num_classes
         for s in E.SPATIAL_PRIORS:
-            ious[m, s] = np.concatenate([question_ious(p, head, s, models.thresholds[m])
-                                         for p in parts])  # fmt: skip
+            ious[m, s] = np.concatenate([E._fit_question_ious(p, head, w, [models.thresholds[m]],
+                                                              s)[0] for p in parts])  # fmt: skip
     thresholds = {m.value: models.thresholds[m] for m in HEADS}
     result = {"tours": tours, "questions": len(types), "thresholds": thresholds, "by_prior": {}}
     for s in E.SPATIAL_PRIORS:
