@@ -65,7 +65,7 @@ from models.pipeline import (
     Pipeline,
     blended_map,
     reweigh_classes,
-    spatial_scales,
+    spatial_questions,
 )
 from models.pose_noise import PoseNoise
 from models.question import QuestionEncoder, parse_question, question_category_ids
@@ -661,7 +661,7 @@ def _fit_tour(ing: _Ingested, head: Pipeline, method: Method) -> _FitTour:
         torch.from_numpy(to_grid(seen, gt.geom, state.geom)),
         torch.from_numpy(np.stack([to_grid(t, gt.geom, state.geom) for t in truth])),
         np.array([int(t.sum()) for t in truth]),
-        spatial_scales(ing.texts, 0.0) == 0.0,
+        spatial_questions(ing.texts),
     )  # fmt: skip
 
 
@@ -775,15 +775,14 @@ def fit_spatial_prior(
         raise ValueError(f"{method.value} has no decoder prior: no spatial prior to fit")
     tours = parts if parts is not None else [_fit_tour(ing, head, method) for ing in ingested]
     w = head.cfg.class_weights or [1.0] * head.memory_model.config.num_classes
-    by = {s: _fit_ious(tours, head, w, thresholds, s) for s in priors}
+    by = {s: _fit_ious(tours, head, w, thresholds, s) for s in {*priors, 1.0}}
     s_best = max(priors, key=lambda s: (by[s].max(), -abs(s - 1.0)))
     ious = by[s_best]
     tie = lambda i: (ious[i], -abs(thresholds[i] - 0.5))  # noqa: E731
     t_best = thresholds[max(range(len(thresholds)), key=tie)]
-    log.info("spatial prior %g: IoU %.4f (1: %.4f)", s_best, ious.max(), by.get(1.0, ious).max())
+    log.info("spatial prior %g: IoU %.4f (1: %.4f)", s_best, ious.max(), by[1.0].max())
     return {"spatial_prior": float(s_best), "threshold": float(t_best),
-            "iou": round(float(ious.max()), 4),
-            "iou_before": round(float(_fit_ious(tours, head, w, thresholds, 1.0).max()), 4),
+            "iou": round(float(ious.max()), 4), "iou_before": round(float(by[1.0].max()), 4),
             "iou_by_prior": {f"{s:g}": {f"{t:g}": round(float(v), 4)
                                         for t, v in zip(thresholds, by[s], strict=True)}
                              for s in priors}}  # fmt: skip

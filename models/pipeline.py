@@ -221,11 +221,10 @@ def blended_map(
     return reweigh_classes(m, class_weights) if len(class_weights) else m
 
 
-def spatial_scales(questions: Sequence[str], spatial_prior: float) -> torch.Tensor:
-    """(Q,) float32 each question's multiple of the decoder prior: ``spatial_prior`` for the
-    spatial questions, 1 for first / last ones (`PipelineConfig.spatial_prior`)."""
-    return torch.tensor([spatial_prior if parse_question(q).type is QuestionType.SPATIAL else 1.0
-                         for q in questions])  # fmt: skip
+def spatial_questions(questions: Sequence[str]) -> torch.Tensor:
+    """(Q,) bool: which questions are spatial (not first / last ones)."""
+    return torch.tensor([parse_question(q).type is QuestionType.SPATIAL for q in questions],
+                        dtype=torch.bool)  # fmt: skip
 
 
 def reweigh_classes(probs: torch.Tensor, class_weights: Sequence[float]) -> torch.Tensor:
@@ -509,7 +508,8 @@ class Pipeline:
             raise ValueError("a LingUNet with a decoder prior needs the decoded map")
         prior = log_odds[question_category_ids(questions)].float()
         if self.cfg.spatial_prior != 1.0:
-            prior = prior * spatial_scales(questions, self.cfg.spatial_prior)[:, None, None]
+            scale = torch.where(spatial_questions(questions), self.cfg.spatial_prior, 1.0)
+            prior = prior * scale[:, None, None]
         return prior
 
     @property
