@@ -709,6 +709,27 @@ def _fit_ious(
     return np.concatenate(per, axis=1).mean(1) if per else np.zeros(len(thresholds))
 
 
+def _prior_fit(
+    ingested: Sequence[_Ingested],
+    models: Models,
+    method: Method,
+    parts: Sequence[_FitTour] | None,
+    what: str,
+) -> tuple[Pipeline, Sequence[_FitTour]]:
+    """The decoder-prior head a fit works on and its tours' `_fit_tour` (``parts`` when
+    already made); a ValueError naming ``what`` for a head without the prior."""
+    head = models.heads[method]
+    if not _has_prior(head):
+        raise ValueError(f"{method.value} has no decoder prior: no {what} to fit")
+    return head, parts if parts is not None else [_fit_tour(i, head, method) for i in ingested]
+
+
+def _best_threshold(ious: np.ndarray, thresholds: Sequence[float]) -> float:
+    """The threshold of the highest IoU (ties: the one nearer 0.5)."""
+    tie = lambda i: (ious[i], -abs(thresholds[i] - 0.5))  # noqa: E731
+    return float(thresholds[max(range(len(thresholds)), key=tie)])
+
+
 @torch.no_grad()
 def fit_class_weights(
     ingested: Sequence[_Ingested],
@@ -726,11 +747,8 @@ def fit_class_weights(
     as they are now. Returns {"class_weights", "threshold" (the best with them), "iou",
     "iou_before" (all weights 1, at its best threshold), "trace" [[class, weight, iou], ...]}.
     ``parts``: the tours' `_fit_tour`, when already made."""
-    head = models.heads[method]
-    if not _has_prior(head):
-        raise ValueError(f"{method.value} has no decoder prior: no class weights to fit")
+    head, tours = _prior_fit(ingested, models, method, parts, "class weights")
     k = head.memory_model.config.num_classes
-    tours = parts if parts is not None else [_fit_tour(ing, head, method) for ing in ingested]
     weights = [1.0] * k
     ious = _fit_ious(tours, head, weights, thresholds)
     before, best = float(ious.max()), float(ious.max())
@@ -745,10 +763,8 @@ def fit_class_weights(
                     best, weights = got, trial
             trace.append([c, round(weights[c], 4), round(best, 4)])
             log.info("class %d weight %.3g: IoU %.4f", c, weights[c], best)
-    ious = _fit_ious(tours, head, weights, thresholds)
-    tie = lambda i: (ious[i], -abs(thresholds[i] - 0.5))  # noqa: E731
-    t_best = thresholds[max(range(len(thresholds)), key=tie)]
-    return {"class_weights": [round(w, 4) for w in weights], "threshold": float(t_best),
+    t_best = _best_threshold(_fit_ious(tours, head, weights, thresholds), thresholds)
+    return {"class_weights": [round(w, 4) for w in weights], "threshold": t_best,
             "iou": round(best, 4), "iou_before": round(before, 4), "trace": trace}  # fmt: skip
 
 
@@ -770,18 +786,14 @@ def fit_spatial_prior(
     included), the one whose best mean top-down IoU over ``thresholds`` is highest (ties: the
     one nearer 1). Returns {"spatial_prior", "threshold" (the best with it), "iou",
     "iou_before" (1, at its best threshold), "iou_by_prior" {prior: {threshold: IoU}}}."""
-    head = models.heads[method]
-    if not _has_prior(head):
-        raise ValueError(f"{method.value} has no decoder prior: no spatial prior to fit")
-    tours = parts if parts is not None else [_fit_tour(ing, head, method) for ing in ingested]
+    head, tours = _prior_fit(ingested, models, method, parts, "spatial prior")
     w = head.cfg.class_weights or [1.0] * head.memory_model.config.num_classes
     by = {s: _fit_ious(tours, head, w, thresholds, s) for s in {*priors, 1.0}}
     s_best = max(priors, key=lambda s: (by[s].max(), -abs(s - 1.0)))
     ious = by[s_best]
-    tie = lambda i: (ious[i], -abs(thresholds[i] - 0.5))  # noqa: E731
-    t_best = thresholds[max(range(len(thresholds)), key=tie)]
+    t_best = _best_threshold(ious, thresholds)
     log.info("spatial prior %g: IoU %.4f (1: %.4f)", s_best, ious.max(), by[1.0].max())
-    return {"spatial_prior": float(s_best), "threshold": float(t_best),
+    return {"spatial_prior": float(s_best), "threshold": t_best,
             "iou": round(float(ious.max()), 4), "iou_before": round(float(by[1.0].max()), 4),
             "iou_by_prior": {f"{s:g}": {f"{t:g}": round(float(v), 4)
                                         for t, v in zip(thresholds, by[s], strict=True)}
