@@ -29,6 +29,7 @@ import torch
 from models.memory import SceneMemory, quantise_probs
 from models.pipeline import Pipeline, native_bf16
 from models.temporal import TemporalState
+from service._allocator import tune_allocator
 from service._local_server import local_server
 from service._plot import line_chart
 from service.answers import png_base64, regions
@@ -53,7 +54,8 @@ def _machine() -> dict:
                 model = line.split(":", 1)[1].strip()
                 break
     return {"cpu": model, "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "torch": torch.__version__, "python": platform.python_version()}  # fmt: skip
+            "torch": torch.__version__, "python": platform.python_version(),
+            "malloc_tuned": tune_allocator()}  # fmt: skip
 
 
 def _questions() -> list[str]:
@@ -85,13 +87,16 @@ def _rss_mb() -> float:
 
 def ingest_in_process(
     pipe: Pipeline, frames: list[TourFrame], decode_s: float, part_frames: int, out_dir: Path,
-    batch: int = 16, walks: int = 1,
+    batch: int | None = None, walks: int = 1,
 ) -> dict:  # fmt: skip
     """The service's ingest stages, timed one by one; the memory saved after every part.
+    ``batch``: frames encoded together, by default the pipeline's ``encode_batch`` (the
+    service's: `Pipeline.update_memory`).
 
     ``walks`` > 1: the tour walked again (the same frames, later), so the tour grows longer
     while the house does not: time against length, and the memory's size and the process's
     RSS at the end of each walk."""
+    batch = batch or pipe.cfg.encode_batch
     t = dict.fromkeys(STAGES, 0.0)
     per_walk: list[dict] = []
     frames = list(frames) * walks

@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+from service._allocator import tune_allocator
+
 __all__ = ["main"]
 
 
@@ -745,6 +747,7 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request otherwise
+    tune_allocator()  # every subcommand that runs the models gains from it
     try:
         return int(args.func(args) or 0)
     except (ValueError, KeyError, FileNotFoundError) as exc:

@@ -18,6 +18,7 @@ import numpy as np
 
 from models.pipeline import OutputSpace
 from models.question import QuestionType, parse_question
+from service._allocator import tune_allocator
 from service.answers import AnswerQueue, png_base64, regions
 from service.auth import KeyRing, RateLimiter, Tenant
 from service.engine import MemoryEngine
@@ -56,6 +57,7 @@ class ServiceContext:
     """The service's state, built by `create_app` from the settings."""
 
     def __init__(self, settings: Settings) -> None:
+        tune_allocator()  # also where the app is served without `emqa serve`
         self.settings = settings
         self.store = TourStore(settings.data_dir)
         self.engine = MemoryEngine.from_settings(settings)
