@@ -548,6 +548,15 @@ class Pipeline:
                 out[i] = torch.from_numpy(pen)
         return out * self.cfg.instance_timing
 
+    @torch.no_grad()
+    def prepare_answers(self, state: SceneMemory) -> None:
+        """Compute and keep in ``state.cache`` what every question about this version of the
+        memory shares (the fast path's `_answer_encoding`), so that the first question after
+        a memory change is answered as fast as the next ones (the service does it while idle
+        after an ingest). The reference path keeps nothing: nothing to do."""
+        if self.fast and state.geom.rows and state.geom.cols:
+            self._answer_encoding(state)
+
     def _answer_encoding(self, state: SceneMemory):
         """(box, LingUNet encoder levels, observed crop, the decoded map's log-odds or None,
         its labels when the answers use the instance timing or None) for this version of the

@@ -16,6 +16,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from models.memory import SceneMemory
 from models.pipeline import OutputSpace
 from models.question import QuestionType, parse_question
 from service._allocator import tune_allocator
@@ -64,7 +65,7 @@ class ServiceContext:
         self.memories = MemoryManager(
             self.store, self.engine, cache_bytes=settings.memory_cache_bytes,
             workers=settings.ingest_workers, batch_frames=settings.ingest_batch_frames,
-            nice=settings.ingest_nice,
+            nice=settings.ingest_nice, on_idle=self._prepare_answers,
         )  # fmt: skip
         self.answers = AnswerQueue(self.engine)
         self._upload_locks: dict[tuple[str, int], asyncio.Lock] = {}
@@ -128,6 +129,16 @@ class ServiceContext:
                      "damaged", report.parts_checked, len(report.removed),
                      len(report.damaged))  # fmt: skip
         self.memories.start()
+
+    def _prepare_answers(self, tour_id: str, state: SceneMemory) -> None:
+        """A tour's ingest caught up: its answers prepared while no question waits, unless a
+        newer memory of it is published first."""
+
+        def current() -> bool:
+            snap = self.memories.cache.get(tour_id)
+            return snap is not None and snap.state is state
+
+        self.answers.warm(state, current)
 
     def close(self) -> None:
         self.answers.close()

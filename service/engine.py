@@ -119,6 +119,10 @@ class MemoryEngine:
             self.pipeline.update_memory(state, _frames(pending))
         return n
 
+    def prepare_answers(self, state: SceneMemory) -> None:
+        """`Pipeline.prepare_answers`: what all questions about ``state`` share, computed now."""
+        self.pipeline.prepare_answers(state)
+
     def answer(self, state: SceneMemory, questions: list[str]) -> np.ndarray:
         """(Q, rows, cols) float32 answer probabilities, one pass over the memory for all."""
         return self.pipeline.answer_many(state, questions).float().numpy()

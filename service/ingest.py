@@ -14,6 +14,7 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -61,8 +62,12 @@ class MemoryManager:
     def __init__(
         self, store: TourStore, engine: MemoryEngine, *, cache_bytes: int, workers: int,
         batch_frames: int = 16, nice: int = 0,
+        on_idle: Callable[[str, SceneMemory], None] | None = None,
     ) -> None:  # fmt: skip
+        """``on_idle(tour_id, state)``: called on the worker when a tour's ingest has caught
+        up (nothing more queued), with the memory it published last."""
         self.store = store
+        self.on_idle = on_idle
         self.engine = engine
         self.memories = MemoryStore(store.tours_dir)
         self.cache: LRUCache[Snapshot] = LRUCache(cache_bytes)
@@ -117,6 +122,9 @@ class MemoryManager:
                     if tour_id not in self._dirty:
                         break
                     self._dirty.discard(tour_id)
+            snap = self.cache.get(tour_id)
+            if self.on_idle is not None and snap is not None and snap.frames:
+                self.on_idle(tour_id, snap.state)
         finally:
             with self._idle:
                 self._running.discard(tour_id)

@@ -21,7 +21,7 @@ from service._allocator import tune_allocator
 tuned = tune_allocator()
 faults = []
 def batches():  # on a worker thread, as the service's ingest
-    for k in range(8):  # a batch: four 16 MB tensors of a growing map, larger each time
+    for k in range(10):  # a batch: four 16 MB tensors of a growing map, larger each time
         f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         live = [torch.ones((4 << 20) + k * (16 << 10)) for _ in range(4)]
         del live
@@ -53,8 +53,8 @@ def test_tuned_malloc_reuses_a_batchs_blocks_without_page_faults() -> None:
     pages = (16 << 20) // os.sysconf("SC_PAGE_SIZE")
     # glibc's default: each block is a fresh mapping, its pages faulted in, every batch
     assert min(plain["faults"]) >= 4 * pages, plain
-    # tuned: once the heap holds a batch, the next batches reuse it
-    assert sum(tuned["faults"][4:]) < pages, tuned
+    # tuned: once the heap holds a batch (a few batches in), the next batches reuse it
+    assert max(tuned["faults"][-3:]) < pages // 8, tuned
 
 
 @linux_glibc

@@ -1,10 +1,12 @@
 """Questions through TestClient: the answer's placement, regions, egocentric masks, growth with
-the tour, and memories that survive a restart (or are rebuilt when unusable)."""
+the tour, memories that survive a restart (or are rebuilt when unusable), and memories
+prepared for questions while the service is idle."""
 
 from __future__ import annotations
 
 import base64
 import json
+import time
 
 import cv2
 import numpy as np
@@ -203,3 +205,32 @@ def test_concurrent_asks_are_answered_in_turn_with_the_same_masks(client, tour):
         with pytest.raises(ValueError, match="empty"):
             bad.result()
         assert good.result()["topdown"]["png_base64"] == alone[1]
+
+
+def _wait_until(cond, timeout_s: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def test_a_published_memory_is_prepared_for_questions_while_idle(client, tour):
+    """test that once a tour's ingest has caught up, the inference thread prepares what all
+    questions about its memory share, without a question; that a question then answers as on
+    a memory it prepares itself; and that a memory superseded before its turn is left."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    ctx = client.app.state.ctx
+    state = ctx.memories.snapshot(tour_id).state
+    assert _wait_until(lambda: bool(state.cache)), "the published memory was not prepared"
+    q = "where did you first see the sofa?"
+    fresh = state.copy()  # the same memory, nothing kept
+    assert not fresh.cache
+    np.testing.assert_array_equal(ctx.answers.answer(state, q), ctx.answers.answer(fresh, q))
+    superseded, latest = state.copy(), state.copy()
+    ctx.answers.warm(superseded, lambda: False)
+    ctx.answers.warm(latest, lambda: True)  # prepared after the first, in order
+    assert _wait_until(lambda: bool(latest.cache))
+    assert not superseded.cache
