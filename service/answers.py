@@ -5,10 +5,10 @@ masks."""
 from __future__ import annotations
 
 import base64
-import itertools
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -24,7 +24,7 @@ __all__ = ["AnswerQueue", "Region", "png_base64", "regions"]
 
 log = logging.getLogger(__name__)
 
-_ASK, _STOP, _WARM = 0, 1, 2  # what the inference thread takes first
+_WAKE, _WARM = object(), object()  # the inference thread's own signals
 
 
 def png_base64(mask: np.ndarray) -> str:
@@ -45,61 +45,91 @@ class AnswerQueue:
     only: `emqa reliability --parts load` measured the difference (docs/reliability.md). The
     rest of an ask (regions, PNGs, egocentric masks) stays in the request's thread.
 
-    While no question waits, the thread also prepares newly published memories (`warm`): what
-    all questions about a memory share is computed once per version, and the first question
-    after a change would otherwise pay it (about a second at 500x500 cells on the 2-core CPU;
-    `emqa bench`'s ``ask_cold_ms``)."""
+    When no question has come for ``quiet_s``, the thread also prepares newly published
+    memories (`warm`): what all questions about a memory share is computed once per version,
+    and the first question after a change would otherwise pay it (about a second at 500x500
+    cells on the 2-core CPU; `emqa bench`'s ``ask_cold_ms``). Only in quiet spells: under a
+    steady load of questions, preparing every uploaded part's memory took the inference
+    thread from them (docs/performance.md, "Session 27"). A question that comes while a
+    memory is being prepared waits for it."""
+
+    quiet_s = 0.5
 
     def __init__(self, engine: MemoryEngine) -> None:
         self.engine = engine
-        self._queue: queue.PriorityQueue = queue.PriorityQueue()
-        self._seq = itertools.count()  # arrival order within a priority
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._closed = False
+        # what to prepare: for each key (a tour), how to get its latest memory; oldest first
+        self._warms: dict[str, Callable[[], SceneMemory | None]] = {}
+        self._last_ask = float("-inf")  # when the last question was answered (monotonic)
 
     def answer(self, state: SceneMemory, question: str) -> np.ndarray:
         """(rows, cols) float32 probabilities for one question (blocks; call off the loop)."""
         self._ensure_worker()
         done: Future = Future()
-        self._queue.put((_ASK, next(self._seq), (state, question, done)))
+        self._queue.put((state, question, done))
         return done.result()
 
-    def warm(self, state: SceneMemory, current: Callable[[], bool]) -> None:
-        """Prepare ``state``'s answers when no question waits, if ``current()`` still says
-        it is the memory questions will read (a newer one may have been published since).
-        Nothing once the queue is closed."""
-        if self._ensure_worker(unless_closed=True):
-            self._queue.put((_WARM, next(self._seq), (state, current)))
+    def warm(self, key: str, latest: Callable[[], SceneMemory | None]) -> None:
+        """In the next quiet spell, prepare the answers of the memory ``latest()`` then gives
+        (None: nothing to prepare); ``key`` (a tour) is prepared once however often it is
+        asked for meanwhile. Nothing once the queue is closed.
+
+        This never starts the inference thread (`start` or a question does): called from an
+        ingest worker, it would start it at the worker's lower CPU priority (Linux threads
+        inherit their creator's nice value), and under `emqa reliability --parts load`
+        every question then took 30% longer (57-74 against 44-55 ms)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._warms.pop(key, None)
+            self._warms[key] = latest
+        self._queue.put(_WAKE)
+
+    def start(self) -> None:
+        """Start the inference thread now (from a thread of normal priority)."""
+        self._ensure_worker()
 
     def close(self) -> None:
         """Stop the inference thread once the questions already queued are answered (memories
         still waiting to be prepared are left: a question prepares its own)."""
         with self._lock:
             thread, self._thread, self._closed = self._thread, None, True
+            self._warms.clear()
         if thread is not None:
-            self._queue.put((_STOP, next(self._seq), None))
+            self._queue.put(None)
             thread.join()
 
-    def _ensure_worker(self, unless_closed: bool = False) -> bool:
-        """Start the inference thread if none runs; False (and none started) when
-        ``unless_closed`` and the queue is closed."""
+    def _ensure_worker(self) -> None:
         with self._lock:
-            if unless_closed and self._closed:
-                return False
             if self._thread is None:
                 self._thread = threading.Thread(target=self._work, name="emqa-answers",
                                                 daemon=True)  # fmt: skip
                 self._thread.start()
-            return True
+
+    def _next(self):
+        """The next question (or wake-up, or None: stop); ``_WARM`` when a memory waits to be
+        prepared and no question has come for ``quiet_s``."""
+        while True:
+            with self._lock:
+                waiting = bool(self._warms)
+            if not waiting:
+                return self._queue.get()
+            left = self._last_ask + self.quiet_s - time.monotonic()
+            try:
+                return self._queue.get(timeout=left) if left > 0 else self._queue.get_nowait()
+            except queue.Empty:
+                if left <= 0:
+                    return _WARM
 
     def _work(self) -> None:
-        while True:
-            kind, _, item = self._queue.get()
-            if kind == _STOP:
-                return
-            if kind == _WARM:
-                self._prepare(*item)
+        while (item := self._next()) is not None:
+            if item is _WAKE:
+                continue
+            if item is _WARM:
+                self._prepare_oldest()
                 continue
             state, question, done = item
             if not done.set_running_or_notify_cancel():
@@ -108,11 +138,22 @@ class AnswerQueue:
                 done.set_result(self.engine.answer(state, [question])[0])
             except BaseException as e:  # the asker gets it; the worker goes on
                 done.set_exception(e)
+            finally:
+                self._last_ask = time.monotonic()
 
-    def _prepare(self, state: SceneMemory, current: Callable[[], bool]) -> None:
+    def _prepare_oldest(self) -> None:
+        with self._lock:
+            if not self._warms:
+                return
+            key = next(iter(self._warms))
+            latest = self._warms.pop(key)
         try:
-            if current():
+            state = latest()
+            if state is not None:
+                t0 = time.perf_counter()
                 self.engine.prepare_answers(state)
+                log.debug("%s: answers prepared in %.0f ms", key,
+                          1000 * (time.perf_counter() - t0))  # fmt: skip
         except Exception:  # a question about it will meet (and report) the same
             log.exception("preparing a memory's answers failed")
 

@@ -128,17 +128,18 @@ class ServiceContext:
             log.info("start-up check: %d parts checked, %d leftovers removed, %d tours "
                      "damaged", report.parts_checked, len(report.removed),
                      len(report.damaged))  # fmt: skip
+        self.answers.start()  # here, at normal priority: not from a niced ingest worker
         self.memories.start()
 
-    def _prepare_answers(self, tour_id: str, state: SceneMemory) -> None:
-        """A tour's ingest caught up: its answers prepared while no question waits, unless a
-        newer memory of it is published first."""
+    def _prepare_answers(self, tour_id: str) -> None:
+        """A tour's ingest caught up: its memory's answers prepared in the next quiet spell
+        (the memory published last by then)."""
 
-        def current() -> bool:
+        def latest() -> SceneMemory | None:
             snap = self.memories.cache.get(tour_id)
-            return snap is not None and snap.state is state
+            return None if snap is None or not snap.frames else snap.state
 
-        self.answers.warm(state, current)
+        self.answers.warm(tour_id, latest)
 
     def close(self) -> None:
         self.answers.close()

@@ -62,10 +62,10 @@ class MemoryManager:
     def __init__(
         self, store: TourStore, engine: MemoryEngine, *, cache_bytes: int, workers: int,
         batch_frames: int = 16, nice: int = 0,
-        on_idle: Callable[[str, SceneMemory], None] | None = None,
+        on_idle: Callable[[str], None] | None = None,
     ) -> None:  # fmt: skip
-        """``on_idle(tour_id, state)``: called on the worker when a tour's ingest has caught
-        up (nothing more queued), with the memory it published last."""
+        """``on_idle(tour_id)``: called on the worker when a tour's ingest has caught up
+        (nothing more queued)."""
         self.store = store
         self.on_idle = on_idle
         self.engine = engine
@@ -122,9 +122,8 @@ class MemoryManager:
                     if tour_id not in self._dirty:
                         break
                     self._dirty.discard(tour_id)
-            snap = self.cache.get(tour_id)
-            if self.on_idle is not None and snap is not None and snap.frames:
-                self.on_idle(tour_id, snap.state)
+            if self.on_idle is not None:
+                self.on_idle(tour_id)
         finally:
             with self._idle:
                 self._running.discard(tour_id)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import base64
 import json
+import os
+import threading
 import time
 
 import cv2
@@ -219,7 +221,8 @@ def _wait_until(cond, timeout_s: float = 30.0) -> bool:
 def test_a_published_memory_is_prepared_for_questions_while_idle(client, tour):
     """test that once a tour's ingest has caught up, the inference thread prepares what all
     questions about its memory share, without a question; that a question then answers as on
-    a memory it prepares itself; and that a memory superseded before its turn is left."""
+    a memory it prepares itself; and that the memory prepared is the one published by its
+    turn (none: nothing)."""
     tour_id = create_with_parts(client, tour.parts[:1])
     wait_ready(client, tour_id)
     ctx = client.app.state.ctx
@@ -229,8 +232,52 @@ def test_a_published_memory_is_prepared_for_questions_while_idle(client, tour):
     fresh = state.copy()  # the same memory, nothing kept
     assert not fresh.cache
     np.testing.assert_array_equal(ctx.answers.answer(state, q), ctx.answers.answer(fresh, q))
-    superseded, latest = state.copy(), state.copy()
-    ctx.answers.warm(superseded, lambda: False)
-    ctx.answers.warm(latest, lambda: True)  # prepared after the first, in order
+    gone, latest = state.copy(), state.copy()
+    ctx.answers.warm("a", lambda: None)  # its tour has no memory by its turn
+    ctx.answers.warm("b", lambda: latest)
     assert _wait_until(lambda: bool(latest.cache))
-    assert not superseded.cache
+    assert not gone.cache
+
+
+def test_memories_are_prepared_only_in_quiet_spells_and_the_latest_of_a_tour(client, tour):
+    """test that a memory waits to be prepared while questions keep coming (here: no quiet
+    spell of an hour), that asking again for the same tour replaces its first request, and
+    that once questions stop for the quiet spell the waiting tours are prepared in order."""
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    ctx = client.app.state.ctx
+    answers, state = ctx.answers, ctx.memories.snapshot(tour_id).state
+    q = "where did you see the sofa?"
+    answers.quiet_s = 3600.0
+    answers.answer(state, q)  # a question just now: no quiet spell for an hour
+    older, newer, other = state.copy(), state.copy(), state.copy()
+    calls: list[str] = []
+
+    def latest(key: str, mem):
+        return lambda: calls.append(key) or mem
+
+    answers.warm("tour-a", latest("a-older", older))
+    answers.warm("tour-a", latest("a-newer", newer))  # replaces the first
+    answers.warm("tour-b", latest("b", other))
+    answers.answer(state, q)  # answered at once, ahead of the memories waiting
+    assert not (older.cache or newer.cache or other.cache) and not calls
+    answers.quiet_s = 0.0
+    answers.warm("tour-c", latest("c", state.copy()))  # wakes the thread
+    assert _wait_until(lambda: len(calls) == 3)
+    assert calls == ["a-newer", "b", "c"]
+    assert newer.cache and other.cache and not older.cache
+
+
+@pytest.mark.skipif(not hasattr(os, "getpriority"), reason="thread priorities: Linux")
+def test_the_inference_thread_keeps_the_normal_priority_beside_niced_ingest(client, tour):
+    """test that the thread answering questions runs at the process's priority, not at the
+    ingest workers' lower one, also when an ingest (which asks for its memory to be prepared)
+    comes before any question: Linux threads inherit their creator's nice value."""
+    assert client.app.state.settings.ingest_nice > 0
+    tour_id = create_with_parts(client, tour.parts[:1])
+    wait_ready(client, tour_id)
+    _ask(client, tour_id, question="where did you see the sofa?")
+    answers = client.app.state.ctx.answers._thread
+    assert answers is not None and answers.native_id is not None
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert os.getpriority(os.PRIO_PROCESS, answers.native_id) == base
