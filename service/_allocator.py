@@ -23,6 +23,7 @@ another C library, or with ``EMQA_MALLOC_TUNING=0``.
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import os
 import sys
@@ -35,19 +36,10 @@ M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8  # glibc's malloc.h
 MMAP_THRESHOLD = 32 << 20  # the largest glibc accepts on 64-bit (HEAP_MAX_SIZE / 2)
 TRIM_THRESHOLD = 1 << 30
 
-_state: dict[str, bool] = {}
-
-
+@functools.cache
 def tune_allocator() -> bool:
-    """Set glibc's mmap and trim thresholds for this process (module doc), once; returns whether
-    they are set."""
-    if "done" in _state:
-        return _state["done"]
-    _state["done"] = done = _tune()
-    return done
-
-
-def _tune() -> bool:
+    """Set glibc's arenas and its mmap and trim thresholds for this process (module doc),
+    once; returns whether they are set."""
     if os.environ.get("EMQA_MALLOC_TUNING", "1") == "0":
         return False
     if "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):

@@ -48,10 +48,9 @@ class AnswerQueue:
     When no question has come for ``quiet_s``, the thread also prepares newly published
     memories (`warm`): what all questions about a memory share is computed once per version,
     and the first question after a change would otherwise pay it (about a second at 500x500
-    cells on the 2-core CPU; `emqa bench`'s ``ask_cold_ms``). Only in quiet spells: under a
-    steady load of questions, preparing every uploaded part's memory took the inference
-    thread from them (docs/performance.md, "Session 27"). A question that comes while a
-    memory is being prepared waits for it."""
+    cells on the 2-core CPU; `emqa bench`'s ``ask_cold_ms``). Only in quiet spells, because
+    a question that comes while a memory is being prepared waits for it: under a steady load
+    of questions (and of uploads, each asking for its tour to be prepared) nothing is."""
 
     quiet_s = 0.5
 
