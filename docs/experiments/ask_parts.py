@@ -1,7 +1,7 @@
-"""Session 27's split of a question's time (notes of issue 7, docs/performance.md "The batch
-of 8, once more"): 8 different questions on `emqa bench`'s synthetic SIDE x SIDE memory,
-answered one by one and together, three times, with the LingUNet decoder's and the instance
-timing's share timed; then `torch.profiler`'s top operators over 8 questions one by one.
+"""Where a question's time goes (docs/performance.md, "Batching 8 questions"): 8 different
+questions on `emqa bench`'s synthetic SIDE x SIDE memory, answered one by one and together,
+three times, with the LingUNet decoder's and the instance timing's share timed; then
+`torch.profiler`'s top operators over 8 questions one by one.
 
     python3 docs/experiments/ask_parts.py [SIDE]   # 500
 

@@ -1,4 +1,4 @@
-"""The class evidence's parts timed alone (session 24, docs/performance.md, "The class evidence").
+"""The class evidence's parts timed alone (docs/performance.md, "The class evidence").
 
     python3 docs/experiments/evidence_costs.py
 

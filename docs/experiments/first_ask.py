@@ -1,4 +1,4 @@
-"""Session 27's measurement of the first question after an ingest (notes of issue 7): `emqa
+"""The first question after an ingest (docs/performance.md, "Memories prepared while idle"): `emqa
 serve` on a free port, the tour POSTed as parts, then after WAIT_S seconds of idle two
 questions, each timed from the client.
 

@@ -1,6 +1,6 @@
-"""Session 27's measurement of the C allocator's settings (`service._allocator`, notes of issue
-7): page faults, CPU time and frames/s with glibc's default malloc and with the tuning, each in
-a fresh process (``EMQA_MALLOC_TUNING=0`` / unset), one after the other.
+"""The C allocator's settings measured (`service._allocator`, docs/performance.md, "The C
+allocator"): page faults, CPU time and frames/s with glibc's default malloc and with the
+tuning, each in a fresh process (``EMQA_MALLOC_TUNING=0`` / unset), one after the other.
 
     python3 docs/experiments/malloc_faults.py ingest TOUR.mcap [FRAMES]   # in process
     python3 docs/experiments/malloc_faults.py thread TOUR.mcap [FRAMES]   # on a worker thread

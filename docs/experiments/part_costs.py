@@ -1,4 +1,4 @@
-"""Session 12's timing of a part's ingest (notes of issue 7): where a part's time goes between
+"""Where a part's ingest time goes (docs/performance.md, "Where a part's time goes"), between
 receiving it and publishing the memory that holds it, with the service's own components.
 
     python3 docs/experiments/part_costs.py TOUR.mcap [PART_FRAMES ...]

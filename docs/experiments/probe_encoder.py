@@ -1,4 +1,4 @@
-"""Session 9's probe (docs/models.md, "Session 9"): an encoder's segmentation on whole tours.
+"""An encoder's probe (docs/models.md, "Ablations"): an encoder's segmentation on whole tours.
 
     python3 docs/experiments/probe_encoder.py [--flip] weights val-00500-800.mcap ...
 

@@ -10,7 +10,7 @@ seen (the memory's time bins; and, recorded on the side while ingesting, each ce
 last observing frame, which the memory does not keep), and the head's answers on them (mean
 probability, answer mass). Then it scores, at the head's calibrated threshold, each rule that
 keeps one instance and cuts the answers on the category's other instances: by time alone (the
-shipped rule before session 15), with a confidence filter (mean probability at least a fraction
+rule without the answer-mass filter), with a confidence filter (mean probability at least a fraction
 of the best candidate's, or answer mass at least a fraction of the largest), and an oracle that
 keeps the instance whose answer overlaps the true one best. Prints the mean top-down IoU of
 each in percent, over the first / last questions, and writes the candidates to OUT.json.
