@@ -15,6 +15,7 @@ __all__ = [
     "SourceConflict",
     "StorageError",
     "TourNotFound",
+    "UpNotFound",
 ]
 
 
@@ -82,3 +83,9 @@ class SourceConflict(StorageError):
 
 def _options(d: dict[str, str]) -> str:
     return ", ".join(f"{k}={v}" for k, v in sorted(d.items())) or "the defaults"
+
+
+class UpNotFound(InvalidTour, ValueError):
+    """``up=auto`` found no floor it can trust (too small, none below the cameras, or evidence
+    that disagrees); the reason names the candidates (422 in the HTTP layer, exit 2 in the CLI,
+    which treats it as the bad input it is)."""

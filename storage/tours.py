@@ -33,7 +33,7 @@ import numpy as np
 from storage._checks import ConventionCheck
 from storage._durable import commit, fsync_dir
 from storage._faults import crash_point
-from storage._up import up_rotation
+from storage._up import DepthEvidence, up_rotation
 from storage.exceptions import (
     InvalidTour,
     PartConflict,
@@ -166,24 +166,6 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-_FLOOR_POINTS_PER_FRAME = 200
-_MAX_FLOOR_POINTS = 20_000
-
-
-def _floor_sample(frame: TourFrame, rng: np.random.Generator) -> np.ndarray:
-    """(<= 200, 3) world points of the lower half of the frame (for up=auto)."""
-    h = frame.depth_m.shape[0]
-    v, u = np.nonzero(frame.depth_m[h // 2 :] > 0)
-    if len(v) == 0:
-        return np.zeros((0, 3))
-    pick = rng.choice(len(v), min(len(v), _FLOOR_POINTS_PER_FRAME), replace=False)
-    v, u = v[pick] + h // 2, u[pick]
-    z = frame.depth_m[v, u].astype(np.float64)
-    i = frame.intr
-    cam = np.stack([(u - i.cx) / i.fx * z, (v - i.cy) / i.fy * z, z], 1)  # (N, 3) optical
-    return cam @ frame.c2w[:3, :3].T + frame.c2w[:3, 3]
-
-
 def scan_part(
     path: Path, *, tolerance_s: float = 0.02, max_pose_gap_s: float = 0.1,
     max_pixels: int = 4096 * 4096, max_frames: int = 1 << 30,
@@ -203,8 +185,7 @@ def scan_part(
     positions: list[tuple[float, float, float]] = []
     check = ConventionCheck()
     c2ws: list[np.ndarray] = []
-    floor: list[np.ndarray] = []
-    rng = np.random.default_rng(0)
+    depth = DepthEvidence()  # a sample of the frames' depth, for up=auto
     static: dict[tuple[str, str], dict] = {}
     for frame in read_frames(
         path, strict=True, tolerance_s=tolerance_s, max_pose_gap_s=max_pose_gap_s, roles=read_as,
@@ -220,15 +201,13 @@ def scan_part(
         stamps.append(frame.stamp_ns)
         check.add(frame.rgb, frame.depth_m, frame.intr, frame.c2w)
         c2ws.append(frame.c2w)
-        room = len(floor) * _FLOOR_POINTS_PER_FRAME < _MAX_FLOOR_POINTS
-        if roles.up is Up.AUTO and not fixed and room:
-            floor.append(_floor_sample(frame, rng))
+        if roles.up is Up.AUTO and not fixed:
+            depth.offer(frame.depth_m, frame.intr, frame.c2w)
     problems = check.problems()
     if problems:
         raise InvalidTour("; ".join(problems))
     if not fixed:
-        pts = np.concatenate(floor) if floor else None
-        roles = roles.with_rotation(up_rotation(roles.up, c2ws, pts))
+        roles = roles.with_rotation(up_rotation(roles.up, c2ws, depth))
         kept = tuple(
             (
                 p,

@@ -8,10 +8,16 @@ at its stamp (linear position, slerp rotation; none when the ground truth has a 
 ``max_pose_gap`` s around it); then every ``every``-th pair is kept, blurry frames (variance of
 the Laplacian below ``blur_threshold``) dropped, and valid depth eroded by a disc of
 ``erode_px`` pixels (depth edges are unreliable). The world's up axis is made +z: ``up="z"``
-keeps the poses, ``"y"`` / ``"-y"`` turn a y-up / y-down world, ``"auto"`` finds up as the direction
-normal to every camera's image +x (horizontal for a camera without roll, whatever its pitch;
-the tour must turn), for held or robot-mounted cameras that stay level (``storage._up``, which
-the MCAP ingest refines with the floor plane).
+keeps the poses, ``"y"`` / ``"-y"`` turn a y-up / y-down world, ``"auto"`` finds the floor in the
+depth of a first pass over a sample of the kept frames, chosen and checked by the cameras and by
+the Kinect's accelerometer where the folder has ``accelerometer.txt`` (``storage._up``; an
+``UpNotFound`` naming the candidates when the evidence is weak or disagrees).
+
+``accelerometer.txt`` (``timestamp ax ay az``, m/s²) is the specific force (up at rest) in the
+Kinect's accelerometer frame, whose axes are the optical frame's -x, -y and +z: found from
+``rgbd_dataset_freiburg1_rpy``, where gravity so turned by the ground-truth poses lies 3.7° from
+the motion-capture +z over 239 frames (mean resultant length 0.994), and every other of the 48
+signed axis permutations 63° or more from it.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import cv2
 import numpy as np
 
 from storage._geometry import interpolate_pose, quaternion_to_matrix
-from storage._up import up_rotation
+from storage._up import DepthEvidence, find_up, rotation_to_z_up, up_rotation
 from storage.conventions import Intrinsics
 from storage.tourfile import TourFrame, TourWriter
 
@@ -37,6 +43,8 @@ CAMERAS = {  # fx, fy, cx, cy of the TUM Kinects (the dataset's page)
     "fr3": (535.4, 539.2, 320.1, 247.6),
 }
 DEPTH_SCALE = 5000.0
+ACCEL_AXES = np.array([-1.0, -1.0, 1.0])  # the accelerometer's axes in the optical frame
+G = 9.81  # m/s²
 
 
 @dataclass(frozen=True)
@@ -65,6 +73,8 @@ class TumSummary:
     dropped_blur: int = 0
     dropped_every: int = 0
     notes: list[str] = field(default_factory=list)
+    up_axis: list[float] | None = None  # up=auto: the up found, in the sequence's world
+    up_evidence: dict[str, str] = field(default_factory=dict)  # up=auto: what it rests on
 
 
 def parse_camera(text: str) -> tuple[float, float, float, float]:
@@ -140,10 +150,66 @@ class _Trajectory:
         return interpolate_pose(self.p[i0], self.q[i0], self.p[i1], self.q[i1], a)
 
 
-def _up_rotation(up: str, c2ws: list[np.ndarray]) -> np.ndarray:
-    """(4, 4) world rotation making +z up, from the cameras alone (``storage._up``)."""
+def _depth(folder: Path, name: str, disc: np.ndarray | None) -> np.ndarray:
+    """(H, W) float32 metres of a depth PNG, 0 where none (eroded by ``disc``)."""
+    raw = cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"cannot read {folder / name}")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ValueError(f"{folder / name}: depth must be 16-bit one-channel PNG")
+    d = raw.astype(np.float32) / DEPTH_SCALE
+    if disc is not None:
+        valid = cv2.erode((raw > 0).astype(np.uint8), disc, borderValue=1)
+        d[valid == 0] = 0.0
+    return d
+
+
+def _gravity_up(folder: Path, picked: list, max_dt: float) -> np.ndarray | None:
+    """(K, 3) unit world up measured by the accelerometer at the picked frames (the module
+    docstring), None without ``accelerometer.txt``; readings far from 1 g (the camera
+    accelerating) are left out."""
+    path = folder / "accelerometer.txt"
+    if not path.is_file():
+        return None
+    rows = _list(path)
+    try:
+        acc = np.array([[float(v) for v in r[1][:3]] for r in rows], np.float64)  # (A, 3)
+    except ValueError:
+        raise ValueError(f"{path}: readings must be 'timestamp ax ay az'") from None
+    if not len(acc) or acc.shape[1] != 3:
+        raise ValueError(f"{path}: readings must be 'timestamp ax ay az'")
+    t = np.array([r[0] for r in rows])
+    out = []
+    for stamp, _, _, c2w in picked:
+        j = int(np.argmin(np.abs(t - stamp)))
+        a = acc[j] * ACCEL_AXES
+        norm = float(np.linalg.norm(a))
+        if abs(t[j] - stamp) <= max_dt and 0.8 * G < norm < 1.2 * G:
+            out.append(c2w[:3, :3] @ (a / norm))
+    return np.array(out) if out else None
+
+
+def _up_rotation(
+    opts: TumOptions, folder: Path, picked: list, disc: np.ndarray | None, s: TumSummary
+) -> np.ndarray:
+    """(4, 4) world rotation making +z up (``storage._up``); ``auto`` reads a sample of the
+    picked frames' depth first."""
     r = np.eye(4)
-    r[:3, :3] = up_rotation(up, c2ws)
+    c2ws = [p[3] for p in picked]
+    if opts.up != "auto":
+        r[:3, :3] = up_rotation(opts.up, c2ws)
+        return r
+    fx, fy, cx, cy = opts.camera
+    depth = DepthEvidence()
+    sample = np.linspace(0, len(picked) - 1, min(len(picked), depth.cfg.max_frames))
+    for k in np.unique(sample.round().astype(int)):
+        d = _depth(folder, picked[k][2], disc)
+        h, w = d.shape
+        depth.offer(d, Intrinsics(fx, fy, cx, cy, w, h), picked[k][3])
+    est = find_up(c2ws, depth, _gravity_up(folder, picked, opts.max_dt))
+    s.up_axis = [round(float(v), 4) for v in est.up]
+    s.up_evidence = est.evidence
+    r[:3, :3] = rotation_to_z_up(-est.up)
     return r
 
 
@@ -174,33 +240,27 @@ def import_tum(
         pairs.append((t, names[0], depth[j][1][0], c2w))
     picked = pairs[:: opts.every]
     s.dropped_every = len(pairs) - len(picked)
-    up = _up_rotation(opts.up, [p[3] for p in picked]) if picked else np.eye(4)
     disc = None
     if opts.erode_px:
         k = 2 * opts.erode_px + 1
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    up = _up_rotation(opts, folder, picked, disc, s) if picked else np.eye(4)
     fx, fy, cx, cy = opts.camera
     with TourWriter(out) as w:
         for i, (t, rgb_name, depth_name, c2w) in enumerate(picked):
             if progress is not None:
                 progress(i + 1, len(picked))
             bgr = cv2.imread(str(folder / rgb_name), cv2.IMREAD_COLOR)
-            raw = cv2.imread(str(folder / depth_name), cv2.IMREAD_UNCHANGED)
-            if bgr is None or raw is None:
-                raise ValueError(f"cannot read {folder / rgb_name} or {folder / depth_name}")
-            if raw.dtype != np.uint16 or raw.ndim != 2:
-                raise ValueError(f"{folder / depth_name}: depth must be 16-bit one-channel PNG")
-            if raw.shape != bgr.shape[:2]:
+            if bgr is None:
+                raise ValueError(f"cannot read {folder / rgb_name}")
+            d = _depth(folder, depth_name, disc)
+            if d.shape != bgr.shape[:2]:
                 raise ValueError(f"{rgb_name} and {depth_name} differ in size")
             gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
             if cv2.Laplacian(gray, cv2.CV_64F).var() < opts.blur_threshold:
                 s.dropped_blur += 1
                 continue
-            d = raw.astype(np.float32) / DEPTH_SCALE
-            if disc is not None:
-                valid = cv2.erode((raw > 0).astype(np.uint8), disc, borderValue=1)
-                d[valid == 0] = 0.0
-            h, wd = raw.shape
+            h, wd = d.shape
             w.write_frame(TourFrame(
                 index=s.kept, stamp_ns=round(t * 1e9), rgb=bgr[..., ::-1].copy(), depth_m=d,
                 intr=Intrinsics(fx, fy, cx, cy, wd, h), c2w=up @ c2w,
