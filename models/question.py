@@ -1,29 +1,42 @@
-"""Questions: the templates' parser, a fixed-vocabulary tokenizer and the 64-d LSTM encoder.
+"""Questions: a fixed-vocabulary tokenizer and the 64-d LSTM encoder (the parser of free
+phrasing is `models.phrasing`, re-exported here).
 
 `parse_question` is what the service reports and what the baselines use: the question type
-(`QuestionType`) and one of the 12 categories, through a synonym table. The answering model sees
-the question through `QuestionEncoder` (token embeddings -> one-layer LSTM, final hidden state).
+(`QuestionType`), its category and, for free phrasing, its kind. The answering model sees the
+question through `QuestionEncoder` (token embeddings -> one-layer LSTM, final hidden state),
+always as the question engine's template (`ParsedQuestion.template`: the service gives it
+"where did you see the sofa?" for "where's the couch"), so its vocabulary is the templates'
+words; the shipped encoder knows the first `VOCAB_12` of them.
 """
 
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from enum import StrEnum
 
 import torch
 from torch import nn
 
 from models._checkpoint import Checkpointable
+from models.phrasing import (
+    ParsedQuestion,
+    QuestionError,
+    QuestionKind,
+    QuestionType,
+    object_words,
+    parse_question,
+)
 from storage.conventions import CATEGORIES, category_id
 
 __all__ = [
     "SYNONYMS",
     "VOCAB",
+    "VOCAB_12",
     "ParsedQuestion",
     "QuestionConfig",
     "QuestionEncoder",
     "QuestionError",
+    "QuestionKind",
     "QuestionType",
     "Tokenizer",
     "parse_question",
@@ -31,119 +44,44 @@ __all__ = [
 ]
 
 
-class QuestionType(StrEnum):
-    SPATIAL = "spatial"  # where did you see the X? / where is my X?
-    FIRST = "first"  # where / when did you first see the X?
-    LAST = "last"  # where / when did you last see the X?
-
-
-class QuestionError(ValueError):
-    """A question outside the templates or about an unknown object."""
-
-
-# Object words (singular and the usual plurals) onto the 12 categories.
-SYNONYMS: dict[str, str] = {
-    **{c: c for c in CATEGORIES},
-    "shelf": "shelving", "shelves": "shelving", "bookcase": "shelving", "bookcases": "shelving",
-    "bookshelf": "shelving", "bookshelves": "shelving",
-    "dresser": "drawers", "dressers": "drawers", "chest of drawers": "drawers",
-    "beds": "bed",
-    "pillow": "cushion", "pillows": "cushion", "cushions": "cushion",
-    "hearth": "fireplace", "fireplaces": "fireplace",
-    "couch": "sofa", "couches": "sofa", "settee": "sofa", "settees": "sofa", "sofas": "sofa",
-    "desk": "table", "desks": "table", "dining table": "table", "tables": "table",
-    "armchair": "chair", "armchairs": "chair", "stool": "chair", "stools": "chair",
-    "chairs": "chair",
-    "cupboard": "cabinet", "cupboards": "cabinet", "wardrobe": "cabinet", "wardrobes": "cabinet",
-    "cabinets": "cabinet",
-    "flower": "plant", "flowers": "plant", "houseplant": "plant", "houseplants": "plant",
-    "plants": "plant",
-    "countertop": "counter", "countertops": "counter", "kitchen counter": "counter",
-    "counters": "counter",
-    "washbasin": "sink", "washbasins": "sink", "basin": "sink", "basins": "sink", "sinks": "sink",
-}  # fmt: skip
-
-_TEMPLATE_WORDS = [
-    "where",
-    "when",
-    "did",
-    "do",
-    "you",
-    "i",
-    "first",
-    "last",
-    "see",
-    "saw",
-    "seen",
-    "notice",
-    "find",
-    "the",
-    "a",
-    "an",
-    "my",
-    "any",
-    "is",
-    "are",
-    "was",
-    "were",
-    "it",
-    "they",
-]
-SPECIALS = ("<pad>", "<unk>")
-VOCAB: tuple[str, ...] = SPECIALS + tuple(
-    dict.fromkeys(_TEMPLATE_WORDS + [w for k in SYNONYMS for w in k.split()])
+# Every word of the 12 categories' names and synonyms (singular and plural) as they were when
+# the shipped question encoder was trained (its 87 embeddings), then the words of the 18
+# categories added after it; a `QuestionEncoder` of ``vocab_size`` n knows the first n words.
+_VOCAB_12 = (
+    "<pad> <unk> where when did do you i first last see saw seen notice find the a an my any "
+    "is are was were it they shelving drawers bed cushion fireplace sofa table chair cabinet "
+    "plant counter sink shelf shelves bookcase bookcases bookshelf bookshelves dresser dressers "
+    "chest of beds pillow pillows cushions hearth fireplaces couch couches settee settees sofas "
+    "desk desks dining tables armchair armchairs stool stools chairs cupboard cupboards "
+    "wardrobe wardrobes cabinets flower flowers houseplant houseplants plants countertop "
+    "countertops kitchen counters washbasin washbasins basin basins sinks"
 )
-
+SPECIALS = ("<pad>", "<unk>")
 _WORD = re.compile(r"[a-z]+")
-_ARTICLE = r"(?:(?:the|a|an|my|any)\s+)?"
-_FORMS = (
-    re.compile(rf"^(?:where|when) did you (?:(first|last) )?(?:see|notice|find) {_ARTICLE}(.+?)"
-               rf"(?: (first|last))?$"),
-    re.compile(rf"^where (?:is|are|was|were) {_ARTICLE}(.+)$"),
-)  # fmt: skip
+VOCAB: tuple[str, ...] = tuple(
+    dict.fromkeys(_VOCAB_12.split() + [w for c in CATEGORIES for w in c.split("_")])
+)
+VOCAB_12 = len(_VOCAB_12.split())  # the shipped question encoder's vocab_size
 
-
-@dataclass(frozen=True)
-class ParsedQuestion:
-    type: QuestionType
-    category: str
-
-
-def parse_question(text: str) -> ParsedQuestion:
-    """Type and category of a templated question; raises `QuestionError` (a ValueError) naming
-    the unknown object or the unparsed question."""
-    norm = " ".join(_WORD.findall(text.lower()))
-    for form in _FORMS:
-        m = form.match(norm)
-        if m is None:
-            continue
-        groups = m.groups()
-        if len(groups) == 3:
-            when, obj, when_after = groups
-            kind = QuestionType(when or when_after) if (when or when_after) else None
-        else:
-            (obj,), kind = groups, None
-        if kind is None and norm.startswith("when"):
-            kind = QuestionType.LAST  # "when did you see the X" asks for the latest sighting
-        if obj not in SYNONYMS:
-            raise QuestionError(
-                f"unknown object {obj!r} in {text!r}; known categories: {', '.join(CATEGORIES)} "
-                "(and their synonyms in models.question.SYNONYMS)"
-            )
-        return ParsedQuestion(kind or QuestionType.SPATIAL, SYNONYMS[obj])
-    raise QuestionError(
-        f"cannot parse {text!r}: expected 'where did you (first|last) see the X?', "
-        "'where is my X?' or 'when did you (first|last) see the X?'"
-    )
+# Object words (singular and plural) onto the categories (`models.phrasing`'s table).
+SYNONYMS: dict[str, str] = object_words().objects
 
 
 def question_category_ids(texts: list[str]) -> torch.Tensor:
-    """(Q,) int64 class id of each question's category (`parse_question`; raises as it does)."""
-    return torch.tensor([category_id(parse_question(t).category) for t in texts], dtype=torch.long)
+    """(Q,) int64 class id of each question's (first) category (`parse_question`; raises as it
+    does, and for a question that names no object)."""
+    ids = []
+    for t in texts:
+        cat = parse_question(t).category
+        if cat is None:
+            raise QuestionError(f"{t!r} names no object")
+        ids.append(category_id(cat))
+    return torch.tensor(ids, dtype=torch.long)
 
 
 class Tokenizer:
-    """Lower-case word split onto `VOCAB` ids; unknown words -> ``<unk>``; ``<pad>`` is 0."""
+    """Lower-case word split onto `VOCAB` ids (or the first words of it that ``vocab`` is);
+    unknown words -> ``<unk>``; ``<pad>`` is 0."""
 
     def __init__(self, vocab: tuple[str, ...] = VOCAB) -> None:
         self.vocab = vocab
@@ -180,9 +118,10 @@ class QuestionEncoder(nn.Module, Checkpointable):
     def __init__(self, config: QuestionConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or QuestionConfig()
-        self.tokenizer = Tokenizer()
-        if cfg.vocab_size != len(self.tokenizer):
-            raise ValueError(f"vocab_size {cfg.vocab_size} != tokenizer's {len(self.tokenizer)}")
+        if not len(SPECIALS) < cfg.vocab_size <= len(VOCAB):
+            raise ValueError(f"vocab_size must be in {len(SPECIALS) + 1}..{len(VOCAB)}, "
+                             f"got {cfg.vocab_size}")  # fmt: skip
+        self.tokenizer = Tokenizer(VOCAB[: cfg.vocab_size])
         self.embed = nn.Embedding(cfg.vocab_size, cfg.embed_dim, padding_idx=0)
         self.lstm = nn.LSTM(cfg.embed_dim, cfg.hidden_dim, num_layers=1, batch_first=True)
 

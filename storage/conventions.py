@@ -32,6 +32,9 @@ __all__ = [
     "CATEGORIES",
     "CELL_M",
     "NUM_CLASSES",
+    "ROOMS",
+    "ROOM_SYNONYMS",
+    "SYNONYMS",
     "VOID",
     "Intrinsics",
     "MapGeometry",
@@ -65,6 +68,65 @@ def category_id(name: str) -> int:
         return CATEGORIES.index(name) + 1
     except ValueError:
         raise KeyError(f"unknown category {name!r}; known: {', '.join(CATEGORIES)}") from None
+
+
+# -- words for the categories and the rooms (`models.phrasing` reads them) ---------------------
+# Everyday British and American words (singular; the parser adds the regular plurals) onto the
+# categories; a category's own name (underscores as spaces) needs no entry.
+SYNONYMS: dict[str, str] = {
+    "shelf": "shelving", "shelves": "shelving", "bookcase": "shelving", "bookshelf": "shelving",
+    "bookshelves": "shelving", "shelving unit": "shelving", "book shelf": "shelving",
+    "drawer": "drawers", "dresser": "drawers", "chest of drawers": "drawers",
+    "chests of drawers": "drawers", "tallboy": "drawers",
+    "mattress": "bed", "double bed": "bed", "single bed": "bed", "bunk bed": "bed",
+    "pillow": "cushion", "throw pillow": "cushion", "scatter cushion": "cushion",
+    "hearth": "fireplace", "fire place": "fireplace", "log burner": "fireplace",
+    "wood burner": "fireplace", "woodburner": "fireplace", "wood stove": "fireplace",
+    "couch": "sofa", "settee": "sofa", "loveseat": "sofa", "love seat": "sofa",
+    "desk": "table", "dining table": "table", "coffee table": "table", "side table": "table",
+    "kitchen table": "table", "writing desk": "table",
+    "armchair": "chair", "stool": "chair", "seat": "chair", "recliner": "chair",
+    "office chair": "chair", "dining chair": "chair", "bar stool": "chair",
+    "cupboard": "cabinet", "wardrobe": "cabinet", "closet": "cabinet", "sideboard": "cabinet",
+    "armoire": "cabinet",
+    "flower": "plant", "houseplant": "plant", "house plant": "plant", "pot plant": "plant",
+    "potted plant": "plant", "plant pot": "plant",
+    "countertop": "counter", "kitchen counter": "counter", "worktop": "counter",
+    "work surface": "counter",
+    "washbasin": "sink", "wash basin": "sink", "basin": "sink", "kitchen sink": "sink",
+    "bathroom sink": "sink",
+    "light": "lamp", "floor lamp": "lamp", "table lamp": "lamp", "standard lamp": "lamp",
+    "reading lamp": "lamp", "desk lamp": "lamp",
+    "television": "tv", "telly": "tv", "tv set": "tv", "television set": "tv", "screen": "tv",
+    "refrigerator": "fridge", "fridge freezer": "fridge", "icebox": "fridge",
+    "cooker": "oven", "stove": "oven", "hob": "oven", "range": "oven", "stovetop": "oven",
+    "washer": "washing_machine", "laundry machine": "washing_machine",
+    "loo": "toilet", "wc": "toilet", "lavatory": "toilet", "commode": "toilet",
+    "bath": "bathtub", "tub": "bathtub", "bath tub": "bathtub",
+    "shower stall": "shower", "shower cubicle": "shower", "shower cabin": "shower",
+    "grand piano": "piano", "upright piano": "piano",
+    "looking glass": "mirror",
+    "painting": "picture", "photo": "picture", "photograph": "picture", "poster": "picture",
+    "picture frame": "picture", "artwork": "picture",
+    "carpet": "rug", "mat": "rug",
+    "heater": "radiator",
+    "pc": "computer", "laptop": "computer", "desktop computer": "computer", "monitor": "computer",
+    "front door": "door", "doorway": "door",
+    "trash can": "bin", "garbage can": "bin", "rubbish bin": "bin", "dustbin": "bin",
+    "wastebasket": "bin", "waste bin": "bin", "trash": "bin", "garbage": "bin",
+    "rubbish": "bin", "wastepaper basket": "bin", "recycling bin": "bin", "pedal bin": "bin",
+    "wall clock": "clock", "alarm clock": "clock",
+}  # fmt: skip
+# The rooms of a house (the values of `sim.house.RoomType`) and the words for them.
+ROOMS: tuple[str, ...] = ("living_room", "bedroom", "kitchen", "bathroom", "office", "hall")
+ROOM_SYNONYMS: dict[str, str] = {
+    "lounge": "living_room", "sitting room": "living_room", "front room": "living_room",
+    "family room": "living_room", "living area": "living_room", "bed room": "bedroom",
+    "guest room": "bedroom", "spare room": "bedroom", "master bedroom": "bedroom",
+    "bath room": "bathroom", "washroom": "bathroom", "study": "office",
+    "home office": "office", "hallway": "hall", "corridor": "hall", "entrance hall": "hall",
+    "entryway": "hall", "foyer": "hall", "landing": "hall",
+}  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -4,12 +4,16 @@ import pytest
 import torch
 
 from models.question import (
+    VOCAB,
+    VOCAB_12,
+    QuestionConfig,
     QuestionEncoder,
     QuestionError,
     QuestionType,
     Tokenizer,
     parse_question,
 )
+from storage.conventions import CATEGORIES, PAPER_CATEGORIES
 from tests.models._model_helpers import assert_all_grads
 
 SYNONYM_CASES = {
@@ -72,3 +76,20 @@ def test_question_encoder_shapes_padding_and_gradients() -> None:
     assert torch.allclose(emb[0], enc.encode_texts(texts[:1])[0], atol=1e-6)
     emb.sum().backward()
     assert_all_grads(enc)
+
+
+def test_the_shipped_vocabulary_reads_the_paper_templates_and_no_new_word() -> None:
+    """test that an encoder of the shipped vocab_size reads every paper category's template
+    without <unk>, the added categories' words lie beyond it, and the full vocabulary has
+    them all."""
+    short = QuestionEncoder(QuestionConfig(vocab_size=VOCAB_12)).tokenizer
+    full = QuestionEncoder().tokenizer
+    assert len(short) == VOCAB_12 == 87 and short.vocab == VOCAB[:VOCAB_12]
+    for cat in PAPER_CATEGORIES:
+        assert short.unk not in short.encode(f"where did you first see the {cat}?")
+    for cat in CATEGORIES[len(PAPER_CATEGORIES) :]:
+        assert short.unk in short.encode(f"where did you see the {cat}?")
+    for cat in CATEGORIES:
+        assert full.unk not in full.encode(f"where did you last see the {cat}?")
+    with pytest.raises(ValueError, match="vocab_size"):
+        QuestionEncoder(QuestionConfig(vocab_size=len(VOCAB) + 1))
