@@ -13,7 +13,7 @@ from models.question import (
     Tokenizer,
     parse_question,
 )
-from storage.conventions import CATEGORIES, PAPER_CATEGORIES
+from storage.conventions import CATEGORIES
 from tests.models._model_helpers import assert_all_grads
 
 SYNONYM_CASES = {
@@ -85,9 +85,9 @@ def test_the_shipped_vocabulary_reads_the_paper_templates_and_no_new_word() -> N
     short = QuestionEncoder(QuestionConfig(vocab_size=VOCAB_12)).tokenizer
     full = QuestionEncoder().tokenizer
     assert len(short) == VOCAB_12 == 87 and short.vocab == VOCAB[:VOCAB_12]
-    for cat in PAPER_CATEGORIES:
+    for cat in CATEGORIES[:12]:  # the paper's
         assert short.unk not in short.encode(f"where did you first see the {cat}?")
-    for cat in CATEGORIES[len(PAPER_CATEGORIES) :]:
+    for cat in CATEGORIES[12:]:
         assert short.unk in short.encode(f"where did you see the {cat}?")
     for cat in CATEGORIES:
         assert full.unk not in full.encode(f"where did you last see the {cat}?")
