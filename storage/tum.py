@@ -31,11 +31,14 @@ import cv2
 import numpy as np
 
 from storage._geometry import interpolate_pose, quaternion_to_matrix
-from storage._up import DepthEvidence, find_up, rotation_to_z_up, up_rotation
+from storage._up import DepthEvidence, UpEstimate, find_up, rotation_to_z_up, up_rotation
 from storage.conventions import Intrinsics
+from storage.exceptions import UpNotFound
 from storage.tourfile import TourFrame, TourWriter
 
-__all__ = ["CAMERAS", "TumOptions", "import_tum", "parse_camera", "quat_to_matrix"]
+__all__ = [
+    "CAMERAS", "TumOptions", "estimate_up", "import_tum", "parse_camera", "quat_to_matrix",
+]  # fmt: skip
 
 CAMERAS = {  # fx, fy, cx, cy of the TUM Kinects (the dataset's page)
     "fr1": (517.3, 516.5, 318.6, 255.3),
@@ -189,16 +192,8 @@ def _gravity_up(folder: Path, picked: list, max_dt: float) -> np.ndarray | None:
     return np.array(out) if out else None
 
 
-def _up_rotation(
-    opts: TumOptions, folder: Path, picked: list, disc: np.ndarray | None, s: TumSummary
-) -> np.ndarray:
-    """(4, 4) world rotation making +z up (``storage._up``); ``auto`` reads a sample of the
-    picked frames' depth first."""
-    r = np.eye(4)
-    c2ws = [p[3] for p in picked]
-    if opts.up != "auto":
-        r[:3, :3] = up_rotation(opts.up, c2ws)
-        return r
+def _find_up(folder: Path, opts: TumOptions, picked: list, disc: np.ndarray | None) -> UpEstimate:
+    """``storage._up.find_up`` over a sample of the picked frames' depth and the accelerometer."""
     fx, fy, cx, cy = opts.camera
     depth = DepthEvidence()
     sample = np.linspace(0, len(picked) - 1, min(len(picked), depth.cfg.max_frames))
@@ -206,24 +201,17 @@ def _up_rotation(
         d = _depth(folder, picked[k][2], disc)
         h, w = d.shape
         depth.offer(d, Intrinsics(fx, fy, cx, cy, w, h), picked[k][3])
-    est = find_up(c2ws, depth, _gravity_up(folder, picked, opts.max_dt))
-    s.up_axis = [round(float(v), 4) for v in est.up]
-    s.up_evidence = est.evidence
-    r[:3, :3] = rotation_to_z_up(-est.up)
-    return r
+    return find_up([p[3] for p in picked], depth, _gravity_up(folder, picked, opts.max_dt))
 
 
-def import_tum(
-    folder: str | Path, out: str | Path, opts: TumOptions | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> TumSummary:  # fmt: skip
-    """Write the sequence in ``folder`` as a tour file ``out``; returns what was kept and why
-    frames were dropped."""
-    opts, folder = opts or TumOptions(), Path(folder)
+def _pick(
+    folder: Path, opts: TumOptions, s: TumSummary
+) -> list[tuple[float, str, str, np.ndarray]]:
+    """(stamp s, colour file, depth file, (4, 4) c2w) of the frames kept before the blur test."""
     rgb = _list(folder / "rgb.txt")
     depth = _list(folder / "depth.txt")
     traj = _Trajectory(_list(folder / "groundtruth.txt"), folder / "groundtruth.txt")
-    s = TumSummary(frames_read=len(rgb))
+    s.frames_read = len(rgb)
     if not depth:
         raise ValueError(f"{folder / 'depth.txt'} lists no depth images")
     dt = np.array([d[0] for d in depth])
@@ -240,11 +228,44 @@ def import_tum(
         pairs.append((t, names[0], depth[j][1][0], c2w))
     picked = pairs[:: opts.every]
     s.dropped_every = len(pairs) - len(picked)
-    disc = None
-    if opts.erode_px:
-        k = 2 * opts.erode_px + 1
-        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-    up = _up_rotation(opts, folder, picked, disc, s) if picked else np.eye(4)
+    return picked
+
+
+def _disc(opts: TumOptions) -> np.ndarray | None:
+    if not opts.erode_px:
+        return None
+    k = 2 * opts.erode_px + 1
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+
+
+def estimate_up(folder: str | Path, opts: TumOptions | None = None) -> UpEstimate:
+    """What ``up="auto"`` finds for the sequence in ``folder`` (its world's up, the floor and the
+    evidence), without writing a tour; ``UpNotFound`` as ``import_tum`` raises it."""
+    opts, folder = opts or TumOptions(), Path(folder)
+    picked = _pick(folder, opts, TumSummary())
+    if not picked:
+        raise UpNotFound("up=auto: no frame with depth and a pose to find the floor in")
+    return _find_up(folder, opts, picked, _disc(opts))
+
+
+def import_tum(
+    folder: str | Path, out: str | Path, opts: TumOptions | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> TumSummary:  # fmt: skip
+    """Write the sequence in ``folder`` as a tour file ``out``; returns what was kept and why
+    frames were dropped (and, for ``up="auto"``, the up found and its evidence)."""
+    opts, folder = opts or TumOptions(), Path(folder)
+    s = TumSummary()
+    picked = _pick(folder, opts, s)
+    disc = _disc(opts)
+    up = np.eye(4)
+    if picked and opts.up == "auto":
+        est = _find_up(folder, opts, picked, disc)
+        s.up_axis = [round(float(v), 4) for v in est.up]
+        s.up_evidence = est.evidence
+        up[:3, :3] = rotation_to_z_up(-est.up)
+    elif picked:
+        up[:3, :3] = up_rotation(opts.up, [p[3] for p in picked])
     fx, fy, cx, cy = opts.camera
     with TourWriter(out) as w:
         for i, (t, rgb_name, depth_name, c2w) in enumerate(picked):

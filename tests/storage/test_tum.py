@@ -13,8 +13,9 @@ import torch
 
 from models.pipeline import Pipeline
 from service.engine import _TINY_ENCODER, _TINY_LINGUNET_WIDTH, _TINY_MEMORY, _frames
+from storage.exceptions import UpNotFound
 from storage.tourfile import read_frames, read_ground_truth
-from storage.tum import TumOptions, import_tum, parse_camera, quat_to_matrix
+from storage.tum import ACCEL_AXES, TumOptions, import_tum, parse_camera, quat_to_matrix
 from tests.service._tours import make_parts
 
 
@@ -27,12 +28,17 @@ def _quat(r: np.ndarray) -> tuple[float, float, float, float]:
     return x, y, z, w
 
 
-def write_tum(frames, folder: Path, world: np.ndarray | None = None, depth_lag_s=0.005) -> None:
-    """A TUM-format sequence of the frames (poses every frame, depth slightly late)."""
+def write_tum(
+    frames, folder: Path, world: np.ndarray | None = None, depth_lag_s=0.005,
+    gravity_up: np.ndarray | None = None,
+) -> None:  # fmt: skip
+    """A TUM-format sequence of the frames (poses every frame, depth slightly late), with
+    ``accelerometer.txt`` reading 1 g along ``gravity_up`` (world) when it is given."""
     (folder / "rgb").mkdir(parents=True)
     (folder / "depth").mkdir()
     world = np.eye(4) if world is None else world
     rgb_lines, depth_lines, gt_lines = ["# color images"], ["# depth maps"], ["# ground truth"]
+    acc_lines = ["# accelerometer data", "# timestamp ax ay az"]
     for f in frames:
         t = f.stamp_ns / 1e9 + 100.0
         cv2.imwrite(str(folder / f"rgb/{t:.6f}.png"), f.rgb[..., ::-1])
@@ -44,9 +50,14 @@ def write_tum(frames, folder: Path, world: np.ndarray | None = None, depth_lag_s
         c2w = world @ f.c2w
         q = _quat(c2w[:3, :3])
         gt_lines.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*c2w[:3, 3], *q)))
+        if gravity_up is not None:  # the specific force in the Kinect accelerometer's axes
+            a = c2w[:3, :3].T @ gravity_up * ACCEL_AXES * 9.81
+            acc_lines.append(f"{t + 0.001:.6f} " + " ".join(f"{v:.6f}" for v in a))
     (folder / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (folder / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (folder / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+    if gravity_up is not None:
+        (folder / "accelerometer.txt").write_text("\n".join(acc_lines) + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +126,22 @@ def test_a_y_up_world_is_turned_z_up(source, tmp_path) -> None:
         np.testing.assert_allclose(heights, [f.c2w[2, 3] for f in frames], atol=0.05)
         down = np.mean([b.c2w[:3, 1] for b in back], axis=0)
         assert down[2] < -0.9  # the cameras' image down points at the floor
+
+
+def test_the_accelerometer_chooses_and_checks_the_floor(source, tmp_path) -> None:
+    """test that accelerometer.txt along the world's up is used, and one 30° off is refused by
+    name (a ValueError: the CLI's exit 2)."""
+    _, frames = source
+    write_tum(frames, tmp_path / "ok", gravity_up=np.array([0.0, 0.0, 1.0]))
+    s = import_tum(tmp_path / "ok", tmp_path / "ok.mcap", _opts(frames, up="auto"))
+    assert "accelerometer" in s.up_evidence and s.up_axis is not None
+    assert s.up_axis[2] > math.cos(math.radians(1.0))
+    a = math.radians(30.0)
+    write_tum(frames, tmp_path / "off", gravity_up=np.array([math.sin(a), 0.0, math.cos(a)]))
+    with pytest.raises(UpNotFound, match="accelerometer") as e:
+        import_tum(tmp_path / "off", tmp_path / "off.mcap", _opts(frames, up="auto"))
+    assert isinstance(e.value, ValueError)
+    assert not (tmp_path / "off.mcap").exists()
 
 
 def test_bad_input_is_named(tmp_path) -> None:
