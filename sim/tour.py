@@ -4,6 +4,10 @@ The agent moves forward ``step_m`` (10 cm) or turns ``turn_deg`` (9 degrees) per
 visits the rooms in depth-first order over the door graph; in each room it walks to a few
 viewpoints far from obstacles and looks all around at each. Paths are A* on a 5 cm walkable grid
 that keeps the agent's radius clear of walls and furniture.
+
+The camera rides on the walker as ``CameraConfig`` says: by default at 1.5 m, pitched 15 degrees
+down, never rolled; ``Motion.HANDHELD`` and ``Motion.ROBOT`` are presets for a hand-held camera
+(1.2-1.7 m, wobbling in pitch and roll) and a robot's (0.3-1 m, level).
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import enum
 import heapq
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -20,7 +24,18 @@ import numpy as np
 from sim.house import House, Rect
 from sim.placement import AGENT_RADIUS_M, Placement
 
-__all__ = ["Action", "Pose2D", "TourConfig", "WalkableGrid", "camera_pose", "plan_tour"]
+__all__ = [
+    "Action",
+    "CameraConfig",
+    "Motion",
+    "Pose2D",
+    "TourConfig",
+    "WalkableGrid",
+    "camera_pose",
+    "camera_poses",
+    "camera_track",
+    "plan_tour",
+]
 
 GRID_M = 0.05
 COLLISION_RADIUS_M = 0.12  # the walker's body; paths are planned with AGENT_RADIUS_M
@@ -33,13 +48,74 @@ class Action(enum.Enum):
     RIGHT = "turn_right"
 
 
+class Motion(enum.Enum):
+    """How the camera is carried: ``CameraConfig.preset``."""
+
+    LEVEL = "level"  # 1.5 m, 15 degrees down, no roll: the tours as they have always been
+    HANDHELD = "handheld"
+    ROBOT = "robot"
+
+
+def _check_range(name: str, r: tuple[float, float], lo: float, hi: float) -> None:
+    if len(r) != 2 or not lo <= r[0] <= r[1] <= hi:
+        raise ValueError(f"{name} must be (low, high) with {lo} <= low <= high <= {hi}, got {r}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Where the camera rides: height above the floor (m), pitch (degrees down), roll (degrees,
+    positive turns image right toward world down).
+
+    Each tour draws a base height, pitch and roll uniformly from the ranges; a wobble (an AR(1)
+    process per quantity with the given standard deviation and a correlation length of
+    ``wobble_steps`` steps) then moves them along the tour, clipped to the ranges. Degenerate
+    ranges and no wobble, the default, draw nothing.
+    """
+
+    height_m: tuple[float, float] = (1.5, 1.5)
+    pitch_deg: tuple[float, float] = (15.0, 15.0)
+    roll_deg: tuple[float, float] = (0.0, 0.0)
+    wobble_height_m: float = 0.0
+    wobble_pitch_deg: float = 0.0
+    wobble_roll_deg: float = 0.0
+    wobble_steps: float = 15.0
+
+    def __post_init__(self) -> None:
+        _check_range("height_m", self.height_m, 0.05, 3.0)
+        _check_range("pitch_deg", self.pitch_deg, -89.0, 89.0)
+        _check_range("roll_deg", self.roll_deg, -89.0, 89.0)
+        wobble = (self.wobble_height_m, self.wobble_pitch_deg, self.wobble_roll_deg)
+        if min(wobble) < 0 or self.wobble_steps < 1:
+            raise ValueError(
+                f"wobbles must be >= 0 and wobble_steps >= 1, got {wobble}, {self.wobble_steps}"
+            )
+
+    @property
+    def fixed(self) -> bool:
+        """True when every frame has the same height, pitch and roll (nothing is drawn)."""
+        ranges = (self.height_m, self.pitch_deg, self.roll_deg)
+        wobble = (self.wobble_height_m, self.wobble_pitch_deg, self.wobble_roll_deg)
+        return all(lo == hi for lo, hi in ranges) and not any(wobble)
+
+    @classmethod
+    def preset(cls, motion: Motion | str) -> CameraConfig:
+        """LEVEL: today's tours. HANDHELD: 1.2-1.7 m, 5-35 degrees down, roll within 10
+        degrees, wobbling (3 cm, 4 degrees pitch, 3 degrees roll). ROBOT: 0.3-1 m, 0-15 degrees
+        down, level (no roll, no wobble)."""
+        motion = Motion(motion)
+        if motion is Motion.HANDHELD:
+            return cls((1.2, 1.7), (5.0, 35.0), (-10.0, 10.0), 0.03, 4.0, 3.0)
+        if motion is Motion.ROBOT:
+            return cls((0.3, 1.0), (0.0, 15.0), (0.0, 0.0))
+        return cls()
+
+
 @dataclass(frozen=True)
 class TourConfig:
     step_m: float = 0.10
     turn_deg: float = 9.0
-    eye_height_m: float = 1.5
-    pitch_deg: float = 15.0  # downward
-    jitter: bool = False  # small head jitter (pitch, roll, height)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    jitter: bool = False  # small head jitter (pitch, roll, height), independent per frame
     jitter_deg: float = 1.0
     jitter_m: float = 0.01
     m2_per_viewpoint: float = 4.5
@@ -316,13 +392,61 @@ def plan_tour(
     return walker.poses[: n + 1], walker.actions[:n]
 
 
-def camera_pose(p: Pose2D, cfg: TourConfig, rng: np.random.Generator | None = None) -> np.ndarray:
+def camera_track(n: int, cam: CameraConfig, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) float64 height_m, pitch_deg, roll_deg of ``n`` consecutive steps (see
+    ``CameraConfig``); draws from ``rng`` only when the camera is not fixed."""
+    ranges = np.array([cam.height_m, cam.pitch_deg, cam.roll_deg], np.float64)  # (3, 2)
+    if cam.fixed:
+        return np.repeat(ranges[None, :, 0], n, axis=0)
+    base = rng.uniform(ranges[:, 0], ranges[:, 1])  # (3,)
+    sigma = np.array([cam.wobble_height_m, cam.wobble_pitch_deg, cam.wobble_roll_deg])
+    a = math.exp(-1.0 / cam.wobble_steps)
+    eps = rng.normal(0.0, 1.0, (n, 3)) * sigma * math.sqrt(1 - a * a)
+    wob = np.empty((n, 3))
+    state = rng.normal(0.0, 1.0, 3) * sigma  # stationary from the first step
+    for i in range(n):
+        state = a * state + eps[i] if i else state
+        wob[i] = state
+    return np.clip(base + wob, ranges[:, 0], ranges[:, 1])
+
+
+def camera_poses(
+    poses: list[Pose2D],
+    cfg: TourConfig,
+    jitter_rng: np.random.Generator,
+    camera_rng: np.random.Generator,
+) -> list[np.ndarray]:
+    """(4, 4) camera-to-world poses of a tour: the camera's track (``camera_rng``) and the
+    per-frame jitter (``jitter_rng``) when ``cfg.jitter``."""
+    cam = cfg.camera
+    if cam.fixed:
+        return [camera_pose(p, cfg, jitter_rng) for p in poses]
+    track = camera_track(len(poses), cam, camera_rng)
+    return [
+        camera_pose(p, cfg, jitter_rng, height_m=h, pitch_deg=pt, roll_deg=r)
+        for p, (h, pt, r) in zip(poses, track.tolist(), strict=True)
+    ]
+
+
+def camera_pose(
+    p: Pose2D,
+    cfg: TourConfig,
+    rng: np.random.Generator | None = None,
+    *,
+    height_m: float | None = None,
+    pitch_deg: float | None = None,
+    roll_deg: float = 0.0,
+) -> np.ndarray:
     """(4, 4) camera-to-world pose of the eye camera at ``p`` (optical frame: x right, y down,
-    z forward), pitched down ``pitch_deg``, with optional jitter."""
-    pitch, roll, height = math.radians(cfg.pitch_deg), 0.0, cfg.eye_height_m
+    z forward), at ``height_m`` pitched down ``pitch_deg`` and rolled ``roll_deg`` (by default
+    the low ends of ``cfg.camera``'s ranges), with optional jitter."""
+    cam = cfg.camera
+    pitch = math.radians(cam.pitch_deg[0] if pitch_deg is None else pitch_deg)
+    height = cam.height_m[0] if height_m is None else height_m
+    roll = math.radians(roll_deg)
     if cfg.jitter and rng is not None:
         pitch += math.radians(float(rng.normal(0, cfg.jitter_deg)))
-        roll = math.radians(float(rng.normal(0, cfg.jitter_deg)))
+        roll += math.radians(float(rng.normal(0, cfg.jitter_deg)))
         height += float(rng.normal(0, cfg.jitter_m))
     ch, sh = math.cos(p.heading), math.sin(p.heading)
     cp, sp = math.cos(pitch), math.sin(pitch)

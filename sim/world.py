@@ -22,7 +22,8 @@ from sim.mesh import SceneObject
 from sim.placement import Placement, furnish, to_scene_objects
 from sim.questions import generate_questions, seen_steps
 from sim.render import Lighting, Renderer
-from sim.tour import Pose2D, TourConfig, camera_pose, plan_tour
+from sim.sensor import SensorConfig, SensorState
+from sim.tour import Pose2D, TourConfig, camera_poses, plan_tour
 from storage.conventions import CELL_M, Intrinsics, MapGeometry, category_id
 
 __all__ = ["World", "WorldConfig", "generate_world", "write_tour"]
@@ -44,6 +45,9 @@ class WorldConfig:
     # within 1 +- model_variety, its colours per channel within 1 +- 2 model_variety; for
     # training data (0: the catalog models as they are, as val and test tours are made)
     model_variety: float = 0.0
+    # the frames as a sensor records them (sim.sensor; off: the renderer's frames); ground
+    # truth (observed cells, questions, instance frames) stays the renderer's
+    sensor: SensorConfig = field(default_factory=SensorConfig)
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -83,7 +87,7 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
     lighting = Lighting.random(rng, [r.rect.centre for r in house.rooms], ceiling)
     poses2d, _ = plan_tour(house, placements, rng, cfg.tour)
     jitter_rng = np.random.default_rng([seed, 0x7177])
-    c2w = [camera_pose(p, cfg.tour, jitter_rng) for p in poses2d]
+    c2w = camera_poses(poses2d, cfg.tour, jitter_rng, np.random.default_rng([seed, 0xCA3E7A]))
     m = 0.1
     cell = cfg.cell_m
     geom = MapGeometry.covering(
@@ -114,6 +118,8 @@ def write_tour(
     n = len(world.c2w) if max_frames is None else min(max_frames, len(world.c2w))
     observed: list[np.ndarray] = []
     render_s = 0.0
+    sensor_rng = np.random.default_rng([seed, SPLITS.index(split), 0x5E4])
+    sensor = SensorState(cfg.sensor, intr, sensor_rng)
     with Renderer(intr) as renderer, TourWriter(out) as writer:
         renderer.set_scene(world.objects, world.lighting)
         writer.write_metadata(
@@ -128,18 +134,22 @@ def write_tour(
                 "rooms": str(len(world.house.rooms)),
                 "area_m2": f"{world.house.area_m2:.2f}",
                 **({"model_variety": str(cfg.model_variety)} if cfg.model_variety else {}),
+                **({"sensor": ",".join(cfg.sensor.enabled)} if cfg.sensor.enabled else {}),
+                **({"camera": repr(cfg.tour.camera)} if not cfg.tour.camera.fixed else {}),
             },
         )
         for i in range(n):
             t = time.perf_counter()
             frame = renderer.render(world.c2w[i])
             render_s += time.perf_counter() - t
+            prev = world.c2w[i - 1] if i else None
+            rgb, depth_m = sensor.apply(frame.rgb, frame.depth_m, world.c2w[i], prev)
             writer.write_frame(
                 TourFrame(
                     i,
                     i * FRAME_PERIOD_NS,
-                    frame.rgb,
-                    frame.depth_m,
+                    rgb,
+                    depth_m,
                     intr,
                     world.c2w[i],
                     frame.instance,

@@ -1,5 +1,7 @@
 """Furnishing and coverage tours."""
 
+import dataclasses
+import hashlib
 import itertools
 import math
 
@@ -8,7 +10,15 @@ import pytest
 
 from sim.house import RoomType
 from sim.placement import furnish
-from sim.tour import TourConfig, WalkableGrid, camera_pose, plan_tour
+from sim.tour import (
+    CameraConfig,
+    TourConfig,
+    WalkableGrid,
+    camera_pose,
+    camera_poses,
+    camera_track,
+    plan_tour,
+)
 from sim.world import generate_world
 
 from .conftest import SMALL
@@ -99,7 +109,7 @@ def test_camera_pose_follows_the_optical_convention():
     """test that the camera looks along the heading, pitched down, with image y pointing down."""
     from sim.tour import Pose2D
 
-    cfg = TourConfig(pitch_deg=15.0)
+    cfg = TourConfig()
     c2w = camera_pose(Pose2D(1.0, 2.0, math.pi / 2), cfg)
     r = c2w[:3, :3]
     assert np.allclose(r.T @ r, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(r), 1)
@@ -133,3 +143,75 @@ def test_furnish_consumes_only_its_rng():
     poses_a, _ = plan_tour(h, a, np.random.default_rng(2))
     poses_b, _ = plan_tour(h, b, np.random.default_rng(2))
     assert poses_a == poses_b
+
+
+def height_pitch_roll(c2w: np.ndarray) -> tuple[float, float, float]:
+    """Height (m), pitch (degrees down) and roll (degrees) of a camera-to-world pose."""
+    right, down, fwd = c2w[:3, 0], c2w[:3, 1], c2w[:3, 2]
+    pitch = math.degrees(math.asin(-fwd[2]))
+    return float(c2w[2, 3]), pitch, math.degrees(math.atan2(-right[2], -down[2]))
+
+
+def test_default_tour_poses_are_the_ones_tours_always_had(small_world):
+    """test that the default camera gives bit-for-bit the poses of tours made before the camera
+    could be configured (hash recorded from that code: 1578 poses of the small world)."""
+    h = hashlib.sha256()
+    for c2w in small_world.c2w:
+        h.update(np.round(np.asarray(c2w), 9).astype(np.float64).tobytes())
+    assert len(small_world.c2w) == 1578
+    assert h.hexdigest() == "802d8edaf2b5028912e06900e8c32b6cd6df8ff191df7f107cf87bde6cb570bc"
+    hpr = np.array([height_pitch_roll(c) for c in small_world.c2w])
+    assert np.allclose(hpr, [1.5, 15.0, 0.0], atol=1e-9)
+
+
+def test_handheld_camera_wobbles_within_its_ranges(small_world):
+    """test that the handheld preset keeps every pose within 1.2-1.7 m, 5-35 degrees down and
+    10 degrees of roll, and that height, pitch and roll change smoothly along the tour."""
+    cfg = TourConfig(camera=CameraConfig.preset("handheld"))
+    poses = camera_poses(small_world.poses2d, cfg, np.random.default_rng(0),
+                         np.random.default_rng(1))  # fmt: skip
+    hpr = np.array([height_pitch_roll(c) for c in poses])
+    lo, hi = np.array([1.2, 5.0, -10.0]), np.array([1.7, 35.0, 10.0])
+    assert np.all(hpr >= lo - 1e-9) and np.all(hpr <= hi + 1e-9)
+    assert hpr[:, 0].std() > 0.01 and hpr[:, 1].std() > 1.0 and hpr[:, 2].std() > 1.0
+    step = np.abs(np.diff(hpr, axis=0)).mean(axis=0)
+    assert np.all(step < 0.5 * hpr.std(axis=0))  # a wobble (independent draws: 1.1 std)
+    for c in poses:
+        r = c[:3, :3]
+        assert np.allclose(r.T @ r, np.eye(3), atol=1e-12)
+
+
+def test_robot_camera_is_low_and_level_through_the_world():
+    """test that a world toured by the robot preset has its camera at one height within
+    0.3-1 m and one pitch within 0-15 degrees for the whole tour, never rolled."""
+    cfg = dataclasses.replace(SMALL, tour=TourConfig(camera=CameraConfig.preset("robot")))
+    world = generate_world(5, "train", cfg)
+    hpr = np.array([height_pitch_roll(c) for c in world.c2w])
+    assert 0.3 <= hpr[0, 0] <= 1.0 and 0.0 <= hpr[0, 1] <= 15.0
+    assert np.allclose(hpr, hpr[0], atol=1e-9) and np.allclose(hpr[:, 2], 0.0, atol=1e-9)
+    plain = generate_world(5, "train", SMALL)
+    assert world.poses2d == plain.poses2d  # the same walk, another camera
+    heights = {generate_world(5, "train", cfg).c2w[0][2, 3] for _ in range(2)}
+    assert heights == {world.c2w[0][2, 3]}  # deterministic by seed
+
+
+def test_camera_track_draws_only_when_the_camera_moves():
+    """test that a fixed camera leaves its generator untouched and gives constant values."""
+    rng = np.random.default_rng(3)
+    track = camera_track(50, CameraConfig(), rng)
+    assert np.array_equal(track, np.tile([1.5, 15.0, 0.0], (50, 1)))
+    assert rng.random() == np.random.default_rng(3).random()
+    moving = camera_track(50, CameraConfig(height_m=(0.5, 1.0)), np.random.default_rng(3))
+    assert 0.5 <= moving[0, 0] <= 1.0 and np.all(moving[:, 0] == moving[0, 0])
+
+
+def test_camera_config_refuses_impossible_ranges():
+    """test that reversed, out-of-bounds ranges and negative wobbles are refused by name."""
+    with pytest.raises(ValueError, match="height_m"):
+        CameraConfig(height_m=(1.7, 1.2))
+    with pytest.raises(ValueError, match="pitch_deg"):
+        CameraConfig(pitch_deg=(0.0, 95.0))
+    with pytest.raises(ValueError, match="wobble"):
+        CameraConfig(wobble_roll_deg=-1.0)
+    with pytest.raises(ValueError):
+        CameraConfig.preset("drone")
