@@ -48,13 +48,17 @@ def save_checkpoint(path: str | Path, module: nn.Module, config: Any) -> None:
     save_file(state, str(path), metadata=meta)
 
 
-def load_checkpoint(path: str | Path) -> tuple[str, dict[str, Any], dict[str, torch.Tensor]]:
-    """Read ``(kind, config dict, state dict)`` from a file written by `save_checkpoint`."""
+def load_checkpoint(
+    path: str | Path, device: str | torch.device = "cpu"
+) -> tuple[str, dict[str, Any], dict[str, torch.Tensor]]:
+    """Read ``(kind, config dict, state dict)`` from a file written by `save_checkpoint`, the
+    tensors read straight onto ``device``."""
     with safe_open(str(path), framework="pt") as f:
         meta = f.metadata() or {}
     if "config" not in meta:
         raise CheckpointError(f"{path}: no config in the safetensors metadata")
-    return meta.get("kind", ""), json.loads(meta["config"]), load_file(str(path))
+    state = load_file(str(path), device=str(torch.device(device)))
+    return meta.get("kind", ""), json.loads(meta["config"]), state
 
 
 class Checkpointable:
@@ -69,12 +73,15 @@ class Checkpointable:
         save_checkpoint(path, self, self.config)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> Self:
-        """Build the model from a checkpoint's config and load its weights (strictly)."""
-        kind, cfg, state = load_checkpoint(path)
+    def from_checkpoint(cls, path: str | Path, map_location: str | torch.device = "cpu") -> Self:
+        """Build the model from a checkpoint's config and load its weights (strictly) on
+        ``map_location``: the tensors are read onto it and the model moved there first, so
+        the weights cross to a GPU once."""
+        kind, cfg, state = load_checkpoint(path, map_location)
         if kind and kind != cls.__name__:
             raise CheckpointError(f"{path} holds a {kind}, not a {cls.__name__}")
         model = cls(config_from_dict(cls.config_class, cfg))  # type: ignore[call-arg]
         assert isinstance(model, nn.Module)
+        model.to(map_location)
         model.load_state_dict(state, strict=True)
-        return model.to(map_location)
+        return model

@@ -137,9 +137,10 @@ def height_above_camera(
     h, w = depth_m.shape[-2:]
     if (intr.width, intr.height) != (w, h):
         intr = intr.scaled(w, h)
-    rot_z = torch.as_tensor(c2w)[:, 2, :3].to(torch.float64)  # (B, 3): world z of each axis
-    u = (torch.arange(w, dtype=torch.float64) - intr.cx) / intr.fx  # (W,) x per unit depth
-    v = (torch.arange(h, dtype=torch.float64) - intr.cy) / intr.fy  # (H,) y per unit depth
+    dev = depth_m.device
+    rot_z = torch.as_tensor(c2w, device=dev)[:, 2, :3].to(torch.float64)  # (B, 3): world z of axes
+    u = (torch.arange(w, dtype=torch.float64, device=dev) - intr.cx) / intr.fx  # (W,) x / depth
+    v = (torch.arange(h, dtype=torch.float64, device=dev) - intr.cy) / intr.fy  # (H,) y / depth
     col = (rot_z[:, :1] * u).float()[:, None, :]  # (B, 1, W)
     row = (rot_z[:, 1:2] * v + rot_z[:, 2:3]).float()[:, :, None]  # (B, H, 1)
     d = depth_m[:, 0].float()

@@ -6,10 +6,23 @@ what the frames see, so a whole tour in one call equals frame-by-frame calls. `P
 runs the question encoder and the LingUNet on the memory (+ temporal channels) and gives answer
 probabilities per cell, zero on cells never observed; `egocentric_mask` carries a top-down answer
 to a frame's pixels.
+
+A pipeline runs on one device (``Pipeline(..., device=)``, `Pipeline.to`; `models.device`
+resolves the ``--device`` setting): its modules, the memories it makes (`new_state`) and the
+frames it reads (`prepare_frames` moves each batch there, once) live on it; answers come back
+on the CPU, where the service makes masks and PNGs of them. Memories are saved from CPU copies
+(`SceneMemory.save`), so a memory made on one device loads on another.
+
+Frames wider than ``PipelineConfig.working_width`` are read at that width (`prepare_frames`):
+colour averaged over each block of pixels, depth sampled (never mixed across holes), the
+intrinsics scaled with them. The shipped models were trained on 320x240 renders, and a
+320-pixel-wide frame already resolves the answers' 2 cm cells at the tours' distances: a
+640x480 sensor frame costs 4x the encoder and the projection for no finer answer.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -21,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from models._checkpoint import config_from_dict
 from models.encoder import EncoderConfig, RGBDEncoder
@@ -50,6 +64,7 @@ from models.temporal import N_SEGMENTS
 from storage.conventions import CELL_M, Intrinsics, MapGeometry
 
 __all__ = [
+    "CudaPrecision",
     "Frames",
     "OutputSpace",
     "Pipeline",
@@ -119,6 +134,19 @@ class OutputSpace(StrEnum):
     EGOCENTRIC = "egocentric"
 
 
+class CudaPrecision(StrEnum):
+    """The fast path's autocast on a CUDA device (`Pipeline.cuda_precision`; the CPU's is
+    chosen by `native_bf16`). ``fp32``: none, the reference's arithmetic with the fast path's
+    caching and cropping."""
+
+    BF16 = "bf16"
+    FP16 = "fp16"
+    FP32 = "fp32"
+
+
+_CUDA_DTYPES = {CudaPrecision.BF16: torch.bfloat16, CudaPrecision.FP16: torch.float16}
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """use_temporal: feed the 20 temporal channels to the LingUNet ("Ours+temporal");
@@ -172,11 +200,22 @@ class PipelineConfig:
     # (`models.evaluate.fit_spatial_prior`); not shipped (1): the multiple that val chose
     # lowered held-out IoU (docs/models.md, "Session 26")
     spatial_prior: float = 1.0
+    # frames wider than this many pixels are read at this width, the height in proportion
+    # (`Pipeline.prepare_frames`; module docstring); None: at the sensor's resolution
+    working_width: int | None = 320
 
     @property
     def egocentric_answer_threshold(self) -> float:
         t = self.egocentric_threshold
         return self.answer_threshold if t is None else t
+
+    def working_size(self, width: int, height: int) -> tuple[int, int]:
+        """(width, height) at which frames of ``width`` x ``height`` pixels are read: the
+        same, or ``working_width`` wide and the height scaled with it (rounded, at least 1)."""
+        w = self.working_width
+        if w is None or width <= w:
+            return width, height
+        return w, max(1, round(height * w / width))
 
     def head_channels(self, mem_dim: int, num_classes: int) -> int:
         """The LingUNet's input channels: memory [+ temporal] [+ classes]."""
@@ -200,6 +239,31 @@ class Frames:
     def slice(self, lo: int, hi: int) -> Frames:
         return Frames(self.rgb[lo:hi], self.depth_m[lo:hi], self.c2w[lo:hi], self.intr)
 
+    def resized(self, width: int, height: int) -> Frames:
+        """The frames at ``width`` x ``height`` (smaller): colour averaged over each source
+        block (``area``), depth the source pixel at ``floor(i * scale)`` (``nearest``: a hole
+        never mixes into valid depth) with the intrinsics that make each kept depth pixel's ray
+        its own (exact for whole scales, 640x480 -> 320x240: ``fx / 2``, ``cx / 2``)."""
+        h0, w0 = self.rgb.shape[-2:]
+        if (width, height) == (w0, h0):
+            return self
+        if width > w0 or height > h0:
+            raise ValueError(f"frames of {w0}x{h0} are not made larger ({width}x{height})")
+        sx, sy = w0 / width, h0 / height
+        i = self.intr
+        intr = Intrinsics(i.fx / sx, i.fy / sy, i.cx / sx, i.cy / sy, width, height)
+        rgb = F.interpolate(self.rgb, size=(height, width), mode="area")
+        depth = F.interpolate(self.depth_m, size=(height, width), mode="nearest")
+        return Frames(rgb, depth, self.c2w, intr)
+
+    def to(self, device: torch.device, non_blocking: bool = False) -> Frames:
+        """The frames' tensors on ``device`` (itself when they are there)."""
+        if self.rgb.device == device and self.depth_m.device == device:
+            return self
+        return Frames(self.rgb.to(device, non_blocking=non_blocking),
+                      self.depth_m.to(device, non_blocking=non_blocking),
+                      self.c2w.to(device, non_blocking=non_blocking), self.intr)  # fmt: skip
+
 
 def blended_map(
     decoded: Callable[[], torch.Tensor],
@@ -221,10 +285,10 @@ def blended_map(
     return reweigh_classes(m, class_weights) if len(class_weights) else m
 
 
-def spatial_questions(questions: Sequence[str]) -> torch.Tensor:
-    """(Q,) bool: which questions are spatial (not first / last ones)."""
+def spatial_questions(questions: Sequence[str], device: torch.device | str = "cpu") -> torch.Tensor:
+    """(Q,) bool on ``device``: which questions are spatial (not first / last ones)."""
     return torch.tensor([parse_question(q).type is QuestionType.SPATIAL for q in questions],
-                        dtype=torch.bool)  # fmt: skip
+                        dtype=torch.bool, device=device)  # fmt: skip
 
 
 def reweigh_classes(probs: torch.Tensor, class_weights: Sequence[float]) -> torch.Tensor:
@@ -272,9 +336,12 @@ def egocentric_lookup(
 
 
 class Pipeline:
-    """Encoder + memory model + LingUNet + question encoder, in eval mode (see module doc)."""
+    """Encoder + memory model + LingUNet + question encoder, in eval mode, on one device (see
+    module doc)."""
 
     fast: bool  # the fast path is on (`set_fast`)
+    device: torch.device  # where the modules, the memories and the frames live (`to`)
+    cuda_precision: CudaPrecision  # the fast path's autocast on CUDA
 
     def __init__(
         self,
@@ -283,7 +350,11 @@ class Pipeline:
         lingunet: LingUNet,
         question_encoder: QuestionEncoder,
         cfg: PipelineConfig | None = None,
+        device: torch.device | str = "cpu",
+        cuda_precision: CudaPrecision | str = CudaPrecision.BF16,
     ) -> None:
+        """``device``: where to run (the modules are moved there); ``cuda_precision``: the
+        fast path's autocast when that is a CUDA device."""
         self.cfg = cfg = cfg or PipelineConfig()
         mem = memory_model.config
         if encoder.config.feat_dim != mem.feat_dim:
@@ -301,12 +372,26 @@ class Pipeline:
                              f"first), got {list(cw)}")  # fmt: skip
         if not cfg.spatial_prior >= 0:  # NaN too
             raise ValueError(f"spatial_prior must be a number >= 0, got {cfg.spatial_prior}")
+        if cfg.working_width is not None and cfg.working_width < 1:
+            raise ValueError(f"working_width must be a width >= 1 or None, got "
+                             f"{cfg.working_width}")  # fmt: skip
         self.encoder = encoder.eval()
         self.memory_model = memory_model.eval()
         self.lingunet = lingunet.eval()
         self.question_encoder = question_encoder.eval()
         self._q_cache: dict[str, torch.Tensor] = {}  # text -> embedding (insertion-ordered)
+        self.cuda_precision = CudaPrecision(cuda_precision)
+        self.to(device)
         self.set_fast(True)
+
+    def to(self, device: torch.device | str) -> Pipeline:
+        """Move the modules to ``device`` (memories made after it live there too; a memory
+        made before is moved by loading its file with ``device``); returns self."""
+        self.device = torch.device(device)
+        for m in (self.encoder, self.memory_model, self.lingunet, self.question_encoder):
+            m.to(self.device)
+        self._q_cache.clear()  # embeddings on the old device
+        return self
 
     def set_fast(self, fast: bool) -> Pipeline:
         """The fast path (default): bf16 autocast (where the CPU computes bf16 natively,
@@ -320,8 +405,27 @@ class Pipeline:
         self.lingunet.to(memory_format=fmt)
         return self
 
+    @property
+    def autocast_dtype(self) -> torch.dtype:
+        """The fast path's arithmetic: bf16 on a CPU that computes it natively
+        (`native_bf16`), ``cuda_precision`` on CUDA, float32 elsewhere and on the reference."""
+        if not self.fast:
+            return torch.float32
+        if self.device.type == "cuda":
+            return _CUDA_DTYPES.get(self.cuda_precision, torch.float32)
+        return torch.bfloat16 if native_bf16() else torch.float32
+
     def _autocast(self) -> torch.autocast:
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.fast and native_bf16())
+        dtype = self.autocast_dtype
+        kind = "cuda" if self.device.type == "cuda" else "cpu"
+        if dtype == torch.float32:
+            return torch.autocast(kind, enabled=False)
+        return torch.autocast(kind, dtype=dtype)
+
+    def _decode_autocast(self) -> contextlib.AbstractContextManager:
+        """Around the LingUNet's tap decoder, which works in its encoding's dtype with the
+        CPU's autocast off (`LingUNet._decode_taps`): on CUDA autocast stays off there too."""
+        return self._autocast() if self.device.type != "cuda" else contextlib.nullcontext()
 
     # -- building -------------------------------------------------------------------------
     @classmethod
@@ -332,28 +436,36 @@ class Pipeline:
         lingunet_width: int = 32,
         cfg: PipelineConfig | None = None,
         seed: int = 0,
+        device: torch.device | str = "cpu",
     ) -> Pipeline:
-        """Untrained modules with consistent sizes (tests, benchmarks)."""
+        """Untrained modules with consistent sizes (tests, benchmarks); initialised on the
+        CPU (the same weights whatever the device), then moved to ``device``."""
         cfg = cfg or PipelineConfig()
         torch.manual_seed(seed)
         enc = RGBDEncoder(encoder_cfg or EncoderConfig())
         mcfg = memory_cfg or MemoryConfig(feat_dim=enc.config.feat_dim)
         in_ch = cfg.head_channels(mcfg.mem_dim, mcfg.num_classes)
         lcfg = LingUNetConfig(in_channels=in_ch, width=lingunet_width, head_dim=lingunet_width)
-        return cls(enc, SceneMemoryModel(mcfg), LingUNet(lcfg), QuestionEncoder(), cfg)
+        return cls(enc, SceneMemoryModel(mcfg), LingUNet(lcfg), QuestionEncoder(), cfg,
+                   device=device)  # fmt: skip
 
     @classmethod
-    def from_dir(cls, weights_dir: str | Path) -> Pipeline:
-        """Load ``pipeline.json`` and the four checkpoints written by `save_dir`."""
+    def from_dir(
+        cls, weights_dir: str | Path, device: torch.device | str = "cpu",
+        cuda_precision: CudaPrecision | str = CudaPrecision.BF16,
+    ) -> Pipeline:  # fmt: skip
+        """Load ``pipeline.json`` and the four checkpoints written by `save_dir`, their
+        weights read straight onto ``device``."""
         d = Path(weights_dir)
         cfg = config_from_dict(PipelineConfig, json.loads((d / PIPELINE_FILE).read_text()))
+        dev = torch.device(device)
         return cls(
-            RGBDEncoder.from_checkpoint(d / CHECKPOINT_FILES["encoder"]),
-            SceneMemoryModel.from_checkpoint(d / CHECKPOINT_FILES["memory_model"]),
-            LingUNet.from_checkpoint(d / CHECKPOINT_FILES["lingunet"]),
-            QuestionEncoder.from_checkpoint(d / CHECKPOINT_FILES["question_encoder"]),
-            cfg,
-        )
+            RGBDEncoder.from_checkpoint(d / CHECKPOINT_FILES["encoder"], dev),
+            SceneMemoryModel.from_checkpoint(d / CHECKPOINT_FILES["memory_model"], dev),
+            LingUNet.from_checkpoint(d / CHECKPOINT_FILES["lingunet"], dev),
+            QuestionEncoder.from_checkpoint(d / CHECKPOINT_FILES["question_encoder"], dev),
+            cfg, device=dev, cuda_precision=cuda_precision,
+        )  # fmt: skip
 
     def save_dir(self, weights_dir: str | Path) -> None:
         d = Path(weights_dir)
@@ -363,13 +475,26 @@ class Pipeline:
         (d / PIPELINE_FILE).write_text(json.dumps(dataclasses.asdict(self.cfg), indent=1))
 
     # -- stages ---------------------------------------------------------------------------
-    def new_state(self, device: str | torch.device = "cpu") -> SceneMemory:
-        """An empty tour memory (0 x 0 cells on the lattice of world (0, 0))."""
+    def new_state(self, device: str | torch.device | None = None) -> SceneMemory:
+        """An empty tour memory (0 x 0 cells on the lattice of world (0, 0)) on ``device``,
+        by default the pipeline's."""
         geom = MapGeometry(0.0, 0.0, self.cfg.cell_m, 0, 0)
         classes = self.memory_model.config.num_classes if self.cfg.evidence_weight > 0 else 0
-        return SceneMemory.create(
-            self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins, device, classes
-        )
+        return SceneMemory.create(self.memory_model.config.mem_dim, geom, self.cfg.temporal_bins,
+                                  self.device if device is None else device,
+                                  classes)  # fmt: skip
+
+    def prepare_frames(self, frames: Frames) -> Frames:
+        """``frames`` as the models read them: at the working resolution
+        (`PipelineConfig.working_size`, `Frames.resized`) and on the pipeline's device, in one
+        copy per batch (on a GPU resized there: a CPU's resizing would cost more than the
+        copy). `update_memory` does it; callers of `encode_for_memory` and `add_encoded` do
+        it first. Frames already prepared are returned as they are."""
+        h, w = frames.rgb.shape[-2:]
+        size = self.cfg.working_size(w, h)
+        if self.device.type == "cuda":
+            frames = frames.to(self.device, non_blocking=True)
+        return frames.resized(*size).to(self.device)
 
     @property
     def feat_upsample(self) -> int:
@@ -442,9 +567,13 @@ class Pipeline:
 
     @torch.no_grad()
     def update_memory(self, state: SceneMemory, frames: Frames) -> SceneMemory:
-        """Add frames to a tour's memory (in place; returned for chaining)."""
+        """Add frames to a tour's memory (in place; returned for chaining); the frames on any
+        device and at any resolution (`prepare_frames`), the memory on the pipeline's."""
+        if state.features.device != self.device:
+            raise ValueError(f"the memory is on {state.features.device}, the pipeline on "
+                             f"{self.device}: load it with device='{self.device}'")  # fmt: skip
         for lo in range(0, len(frames), self.cfg.encode_batch):
-            part = frames.slice(lo, lo + self.cfg.encode_batch)
+            part = self.prepare_frames(frames.slice(lo, lo + self.cfg.encode_batch))
             self.add_encoded(state, part, *self.encode_for_memory(part))
         return state
 
@@ -508,7 +637,8 @@ class Pipeline:
             raise ValueError("a LingUNet with a decoder prior needs the decoded map")
         prior = log_odds[question_category_ids(questions)].float()
         if self.cfg.spatial_prior != 1.0:
-            scale = torch.where(spatial_questions(questions), self.cfg.spatial_prior, 1.0)
+            scale = torch.where(spatial_questions(questions, prior.device),
+                                self.cfg.spatial_prior, 1.0)  # fmt: skip
             prior = prior * scale[:, None, None]
         return prior
 
@@ -530,23 +660,26 @@ class Pipeline:
         (the memory decoder's argmax, 0 off the observed cells; ``box``: its rows and columns,
         as `memory_input`), its candidates weighed by the answer probabilities ``probs``
         (Q, rows, cols) without the timing (`PipelineConfig.instance_min_mass`); None when
-        this pipeline does not use the instance timing."""
+        this pipeline does not use the instance timing. Computed on the CPU (the instances
+        are found there), returned on ``labels``' device."""
         if not self.uses_timing:
             return None
         g, t = state.geom, state.temporal
         r0, r1, c0, c1 = box or (0, g.rows, 0, g.cols)
-        bits = t.bits.reshape(g.rows, g.cols, -1)[r0:r1, c0:c1]
-        lab = labels.cpu().numpy()
         out = torch.zeros(len(questions), r1 - r0, c1 - c0)
+        kinds = [parse_question(text).type for text in questions]
+        if all(k is QuestionType.SPATIAL for k in kinds):  # spatial questions: no penalty
+            return out.to(labels.device)
+        bits = t.bits.reshape(g.rows, g.cols, -1)[r0:r1, c0:c1].cpu()
+        lab = labels.cpu().numpy()
         cats = question_category_ids(questions).tolist()
-        for i, (text, cat) in enumerate(zip(questions, cats, strict=True)):
-            kind = parse_question(text).type
-            if kind is not QuestionType.SPATIAL:  # spatial questions: no penalty
+        for i, (kind, cat) in enumerate(zip(kinds, cats, strict=True)):
+            if kind is not QuestionType.SPATIAL:
                 p = None if probs is None else probs[i].float().cpu().numpy()
                 pen = timing_penalty(lab == cat, bits, t.shift, t.n_frames, kind, probs=p,
                                      min_mass=self.cfg.instance_min_mass)  # fmt: skip
                 out[i] = torch.from_numpy(pen)
-        return out * self.cfg.instance_timing
+        return (out * self.cfg.instance_timing).to(labels.device)
 
     @torch.no_grad()
     def prepare_answers(self, state: SceneMemory) -> None:
@@ -611,8 +744,8 @@ class Pipeline:
 
     @torch.no_grad()
     def answer_many(self, state: SceneMemory, questions: list[str]) -> torch.Tensor:
-        """(Q, rows, cols) float32 answer probabilities, one memory encoding for all the
-        questions (zero on never-observed cells)."""
+        """(Q, rows, cols) float32 answer probabilities on the CPU, one memory encoding for
+        all the questions (zero on never-observed cells)."""
         q = self._question_embeddings(questions)  # (Q, q_dim)
         if not self.fast:  # the reference: the whole map, fp32, nothing kept
             odds = None
@@ -627,7 +760,7 @@ class Pipeline:
                 labels = decoded[0].argmax(0) * state.observed_map()
                 probs = torch.sigmoid(logits) * obs
                 logits = logits + self.timing_logits(state, questions, labels, probs=probs)
-            return torch.sigmoid(logits) * obs  # (Q, rows, cols)
+            return (torch.sigmoid(logits) * obs).cpu()  # (Q, rows, cols)
         g = state.geom
         if g.rows == 0 or g.cols == 0:
             raise ValueError("the memory is empty: no frame has been added")
@@ -638,13 +771,13 @@ class Pipeline:
         box, enc, obs, odds, labels = prep
         r0, r1, c0, c1 = box
         prior = self.answer_priors(odds, questions)
-        with self._autocast():
+        with self._decode_autocast():
             logits = self.lingunet.decode(enc, q, (r1 - r0, c1 - c0), taps=True, prior=prior)
         logits = logits.float()
         if labels is not None:
             probs = torch.sigmoid(logits) * obs
             logits = logits + self.timing_logits(state, questions, labels, box, probs)
-        out[:, r0:r1, c0:c1] = torch.sigmoid(logits) * obs
+        out[:, r0:r1, c0:c1] = (torch.sigmoid(logits) * obs).cpu()
         return out
 
     def answer(
