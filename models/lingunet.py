@@ -24,7 +24,7 @@ the category alone does not say: which of its instances a first/last question me
 the decoded map is wrong. The three blend weights (``prior_mix``, starting at 1, 1, 0) are
 meant to train faster than the rest (the qa stage gives them a larger learning rate), so that a
 head can find the blend in a few hundred steps; `emqa calibrate` then picks b / a on whole
-val tours (`models.evaluate.calibrate`). The prior is added at full resolution, after the
+val tours (`lab.calibrate.calibrate`). The prior is added at full resolution, after the
 half-resolution logits are upsampled.
 
 The encoder depends on the memory only, so `LingUNet.answer_batch` runs it once for all the

@@ -291,10 +291,10 @@ def test_the_floor_is_the_most_common_top_and_the_height_map_is_measured_from_it
 
 def test_a_decoder_that_gains_the_height_input_decodes_as_before_and_learns_from_it() -> None:
     """test that a decoder grown by the height input (its new input channel's weights zero,
-    `models.train._grow_into`) gives the plain decoder's logits, reads one more channel
+    `lab._stage._grow_into`) gives the plain decoder's logits, reads one more channel
     (`decoder_input`: the memory, then the height map), and that the top-down CE reaches the
     new weights, which then make the logits depend on the heights."""
-    from models.train import _grow_into
+    from lab._stage import _grow_into
 
     torch.manual_seed(2)
     plain = SceneMemoryModel(dataclasses.replace(TINY_MEMORY, batch_norm=False)).eval()

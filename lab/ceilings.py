@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.data import class_lut
-from models.metrics import mask_scores
+from lab.data import class_lut
+from lab.metrics import mask_scores
 from models.projection import project
 from storage.conventions import category_id
 from storage.tourfile import read_frames, read_ground_truth

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.train import _class_weights
+from lab.train_encoder import _class_weights
 
 
 def test_class_weights_keep_void_at_one_and_bound_rare_classes():
@@ -35,7 +35,7 @@ def test_recolouring_changes_only_the_chosen_categories_pixels_within_range() ->
     alone, gives (at probability 1) each class's pixels, void's too, a new colour in [0, 1],
     the same transform for all of one class's pixels in a frame and another for another
     class, and that the CLI refuses a probability outside [0, 1]."""
-    from models.train import recolour_categories
+    from lab.train_encoder import recolour_categories
     from service.cli import main
 
     torch.manual_seed(0)
@@ -63,9 +63,9 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     """test that `emqa train` runs every stage on tiny generated tours, writes a weights folder
     the pipeline and the evaluator load (with calibrated thresholds), and skips finished
     stages when run again."""
-    from models._evalmodels import load_models
+    from lab._evalmodels import load_models
+    from lab.train import STAGES, train
     from models.pipeline import Pipeline
-    from models.train import STAGES, train
 
     _tiny_data(tmp_path, 60, 40)
     out = tmp_path / "w"
@@ -86,7 +86,7 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     train(tmp_path / "data", out, list(STAGES), minutes, said.append)
     assert all("skipped" in line for line in said) and len(said) == len(STAGES)
     # the qa stage's second phase: longer windows on bigger crops (here 40 steps, 120 cells)
-    from models.train import train_qa
+    from lab.train_qa import train_qa
 
     (out / ".train" / "qa.pt").unlink()
     qa = train_qa(tmp_path / "data", out, 0.01, said.append, long_from_minutes=0.0,
@@ -94,8 +94,8 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert qa["long_windows"] == 1 and qa["long_steps"] >= 1
     assert Pipeline.from_dir(out).lingunet.config.out_stride == 2
     # the memory stage's decoder phase, resumed from the joint phase: the GRU stays as it was
+    from lab.train_memory import train_memory
     from models.memory import SceneMemoryModel
-    from models.train import train_memory
 
     before = SceneMemoryModel.from_checkpoint(out / "memory.safetensors")
     assert before.context is None and pipe.memory_model.context is None  # an optional stage
@@ -131,9 +131,10 @@ def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
     """test that `emqa train --stage encoder --encoder-height` writes an encoder with the
     height input, and that the later stages' features of a short tour come from it (depth
     and heights in, the plain depth out for the projection)."""
-    from models.data import load_house
+    from lab.data import load_house
+    from lab.train import train
+    from lab.train_memory import _short_tours, _window_inputs
     from models.encoder import RGBDEncoder
-    from models.train import _short_tours, _window_inputs, train
     from service.cli import main
 
     _tiny_data(tmp_path, 30, 20)
@@ -173,11 +174,12 @@ def test_the_features_projected_finer_from_the_memory_stage_on(tmp_path) -> None
     config (its tensors unchanged) and the record, that the memory stage then builds its
     memories from the finer projection (more cells of a window observed than at 2), and
     that the CLI refuses a factor the projection does not take."""
-    from models.data import load_house
+    from lab.data import load_house
+    from lab.train import train
+    from lab.train_memory import _build_memory, _short_tours, _window_inputs
     from models.encoder import RGBDEncoder
     from models.memory import SceneMemoryModel
     from models.pipeline import PipelineConfig
-    from models.train import _build_memory, _short_tours, _window_inputs, train
     from service.cli import main
 
     _tiny_data(tmp_path, 30, 20)
@@ -221,8 +223,8 @@ def test_a_resumed_stage_keeps_new_parameters_at_their_initial_values(tmp_path) 
 
     import pytest
 
+    from lab._stage import _Stage
     from models.lingunet import LingUNet, LingUNetConfig
-    from models.train import _Stage
 
     cfg = LingUNetConfig(in_channels=4, q_dim=8, width=8, head_dim=8, out_stride=2)
     old = LingUNet(cfg)
@@ -254,8 +256,8 @@ def test_a_resumed_head_that_gained_input_channels_answers_as_before(tmp_path) -
 
     import pytest
 
+    from lab._stage import _Stage
     from models.lingunet import LingUNet, LingUNetConfig
-    from models.train import _Stage
 
     cfg = LingUNetConfig(in_channels=4, q_dim=8, width=8, head_dim=8, out_stride=2)
     old = LingUNet(cfg).eval()
@@ -284,7 +286,7 @@ def test_the_house_stream_keeps_what_fits_and_loads_the_rest_again(tmp_path) -> 
     """test that `_houses` gives every tour once a pass, keeps loaded houses for later passes
     while they fit in its byte budget (the same arrays come back, not decoded again), loads
     them afresh with no budget, and draws new noisy poses for a kept house each pass."""
-    from models.train import _house_bytes, _houses
+    from lab._stage import _house_bytes, _houses
     from sim.house import HouseConfig
     from sim.world import WorldConfig, write_tour
 

@@ -11,19 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from models._evalmodels import RandomSizes
-from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode
-from models.encoder import RGBDEncoder
-from models.evaluate import (
-    Method,
-    _egobuffer_answers,
-    _ingest,
-    _map_input,
-    _paired,
-    evaluate,
-    format_table,
-)
-from models.metrics import (
+from lab._evalmodels import Method, RandomSizes
+from lab.evaluate import _paired, evaluate, format_table
+from lab.ingest import _egobuffer_answers, _ingest
+from lab.metrics import (
     EgoSampling,
     MaskScores,
     QuestionScores,
@@ -34,6 +25,9 @@ from models.metrics import (
     summarise,
     to_grid,
 )
+from lab.outputs import _map_input
+from models.baselines import EgoBuffer, EgoBufferConfig, EgoBufferMode
+from models.encoder import RGBDEncoder
 from models.pipeline import Frames
 from sim.house import HouseConfig
 from sim.world import WorldConfig, write_tour
@@ -242,7 +236,7 @@ def test_evaluate_skips_methods_without_weights(tiny_tour, tmp_path) -> None:
 def test_pose_noise_changes_the_memory_not_the_truth(tiny_tour, tiny_result) -> None:
     """test that --pose-noise builds the memory from noisy poses (other answers, same
     questions and ground truth) and is recorded in the result."""
-    from models.evaluate import EvalConfig
+    from lab.ingest import EvalConfig
 
     noisy = evaluate([tiny_tour], random_init=True, sizes=TINY_SIZES,
                      methods=["Ours+temporal", "SMNetDecoder"],
@@ -259,8 +253,9 @@ def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, 
     threshold, and that write_thresholds stores them where the loaders read them."""
     import json
 
-    from models._evalmodels import load_models
-    from models.evaluate import evaluate_tour, write_thresholds
+    from lab._evalmodels import load_models
+    from lab.calibrate import write_thresholds
+    from lab.evaluate import evaluate_tour
 
     models = load_models(None, random_init=True, sizes=TINY_SIZES)
     methods = [Method.OURS_TEMPORAL, Method.LANG_ONLY]
@@ -284,8 +279,9 @@ def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(
     """test that with prior_weights the sweep also scores each (threshold, ratio) for the heads
     with a decoder prior only, that the ratio changes their answers and is undone afterwards,
     and that write_prior_weights stores a chosen ratio in the head's checkpoint."""
-    from models._evalmodels import load_models
-    from models.evaluate import evaluate_tour, write_prior_weights
+    from lab._evalmodels import load_models
+    from lab.calibrate import write_prior_weights
+    from lab.evaluate import evaluate_tour
     from models.lingunet import LingUNet
 
     models = load_models(None, random_init=True, sizes=TINY_SIZES)
@@ -317,8 +313,9 @@ def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(
     pipeline.json, where the pipeline reads it."""
     import json
 
-    from models._evalmodels import load_models
-    from models.evaluate import evaluate_tour, write_timing_weight
+    from lab._evalmodels import load_models
+    from lab.calibrate import write_timing_weight
+    from lab.evaluate import evaluate_tour
     from models.lingunet import LingUNet
     from models.pipeline import Pipeline
 
@@ -351,18 +348,16 @@ def test_the_class_weight_fit_scores_as_evaluate_does_and_is_written(tiny_tour, 
     scores the head with those weights set (a memory keeping class evidence, a decoder-prior
     head with the instance timing), never ends below where it began, and that
     write_class_weights stores its weights where the pipeline reads them."""
-    from models._evalmodels import load_models
-    from models.evaluate import (
-        EvalConfig,
+    from lab._evalmodels import load_models
+    from lab.calibrate import (
         _fit_ious,
         _fit_tour,
-        _ingest_tour,
-        _sweep_topdown,
-        _Timer,
         fit_class_weights,
         set_class_weights,
         write_class_weights,
     )
+    from lab.evaluate import _sweep_topdown
+    from lab.ingest import EvalConfig, _ingest_tour, _Timer
     from models.lingunet import LingUNet
     from models.pipeline import Pipeline
 
@@ -403,19 +398,17 @@ def test_the_spatial_prior_fit_scores_as_evaluate_does_and_is_written(tiny_tour,
     head with it set (with class weights too), that it moves the spatial questions' answers
     only, that the fit picks the best of those it tries, and that write_spatial_prior stores
     it where the pipeline reads it."""
-    from models._evalmodels import load_models
-    from models.evaluate import (
-        EvalConfig,
+    from lab._evalmodels import load_models
+    from lab.calibrate import (
         _fit_ious,
         _fit_tour,
-        _ingest_tour,
-        _sweep_topdown,
-        _Timer,
         fit_spatial_prior,
         set_class_weights,
         set_spatial_prior,
         write_spatial_prior,
     )
+    from lab.evaluate import _sweep_topdown
+    from lab.ingest import EvalConfig, _ingest_tour, _Timer
     from models.lingunet import LingUNet
     from models.pipeline import Pipeline
 
@@ -464,8 +457,9 @@ def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(
     that write_thresholds stores it where load_models and the pipeline read it, and that
     evaluate then scores egocentric answers at it and top-down ones at their own threshold
     (an explicit --threshold, or --egocentric-threshold, overriding it)."""
-    from models._evalmodels import load_models
-    from models.evaluate import EvalConfig, calibrate, write_thresholds
+    from lab._evalmodels import load_models
+    from lab.calibrate import calibrate, write_thresholds
+    from lab.ingest import EvalConfig
     from models.pipeline import Pipeline
 
     tiny_pipeline().save_dir(tmp_path)  # Ours+temporal only, no decoder prior
@@ -502,9 +496,9 @@ def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny
     one-hot true classes, at full and at half resolution."""
     import torch.nn.functional as F
 
+    from lab.ceilings import summarise, tour_ceilings
+    from lab.data import class_lut
     from models.baselines import EgoSemSegMap
-    from models.ceilings import summarise, tour_ceilings
-    from models.data import class_lut
     from storage.conventions import NUM_CLASSES, category_id
 
     got = tour_ceilings(tiny_tour, strides=(1, 2))

@@ -1,4 +1,4 @@
-"""The methods of Table 1 as `models.evaluate` runs them: loaded from a weights folder, or
+"""The methods of Table 1 as `lab.evaluate` runs them: loaded from a weights folder, or
 untrained at consistent sizes (tests, timing).
 
 Weights layout (what the trainer writes): ``DIR/`` in `Pipeline.from_dir`'s layout is
@@ -55,7 +55,7 @@ HEAD_FILES = {  # method -> (folder under the weights dir, head checkpoint)
 }
 QUESTION_FILE = CHECKPOINT_FILES["question_encoder"]
 # method -> answer threshold calibrated on val, and under "egocentric" method -> the threshold
-# of its egocentric answers (`models.evaluate.calibrate`)
+# of its egocentric answers (`lab.calibrate.calibrate`)
 THRESHOLDS_FILE = "thresholds.json"
 EGOCENTRIC_KEY = "egocentric"
 
