@@ -164,3 +164,55 @@ def test_model_variety_makes_each_placed_model_a_variant_of_its_catalog_model():
     with pytest.raises(ValueError, match="variety"):
         generate_world(5, "train", dataclasses.replace(SMALL, model_variety=0.7))
     assert main(["sim", "dataset", "--houses", "1", "--out", "x", "--model-variety", "0.5"]) == 2
+
+
+def test_default_world_renders_the_frames_it_always_did(small_world):
+    """test that every 40th frame of the small world's tour renders bit for bit as before the
+    sensor and camera models existed (hash recorded from that code, Mesa llvmpipe)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with Renderer(SMALL.intrinsics) as r:
+        r.set_scene(small_world.objects, small_world.lighting)
+        for c2w in small_world.c2w[::40]:
+            f = r.render(c2w)
+            for a in (f.rgb, f.depth_m, f.instance):
+                h.update(a.tobytes())
+    assert h.hexdigest() == "91ca7c7c51437f2e6d5cdbed3f2f9d905d311b4c2597bf8c105270852931c421"
+
+
+def test_a_sensed_tour_keeps_the_renderers_ground_truth(tmp_path):
+    """test that a tour written through the Kinect sensor model has depth only within 0.4-5 m,
+    with holes, changed colour and its sensor in the metadata, while its poses, instance frames
+    and ground truth equal those of the same tour without it."""
+    import dataclasses
+
+    from mcap.reader import make_reader
+
+    from sim.sensor import SensorConfig
+    from sim.world import write_tour
+    from storage.tourfile import read_frames, read_ground_truth
+
+    kinect = dataclasses.replace(SMALL, sensor=SensorConfig.preset("kinect"))
+    paths = {}
+    for name, cfg in (("plain", SMALL), ("kinect", kinect)):
+        paths[name] = tmp_path / f"{name}.mcap"
+        write_tour(5, paths[name], "train", cfg, max_frames=12)
+    plain, sensed = (list(read_frames(paths[k])) for k in ("plain", "kinect"))
+    valid = np.concatenate([f.depth_m.ravel() for f in sensed])
+    valid = valid[valid > 0]
+    assert valid.min() >= 0.4 and valid.max() <= 5.0
+    assert np.mean([(f.depth_m > 0).mean() for f in sensed]) < 0.98
+    assert np.mean([(f.depth_m > 0).mean() for f in plain]) > 0.99
+    for a, b in zip(plain, sensed, strict=True):
+        assert np.array_equal(a.c2w, b.c2w) and np.array_equal(a.instances, b.instances)
+        assert not np.array_equal(a.rgb, b.rgb)
+    ga, gb = read_ground_truth(paths["plain"]), read_ground_truth(paths["kinect"])
+    assert np.array_equal(ga.instance_map, gb.instance_map)
+    assert ga.questions == gb.questions
+    with open(paths["kinect"], "rb") as f:
+        tour_meta = [
+            dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "emqa.tour"
+        ]
+    sensor = [m["sensor"] for m in tour_meta if "sensor" in m]
+    assert sensor and set(sensor[0].split(",")) == set(SensorConfig.preset("kinect").enabled)
