@@ -1,6 +1,7 @@
 """Answering: questions answered in arrival order on one inference thread (`AnswerQueue`),
 masks become PNGs and connected regions (`instances`), top-down answers become egocentric
-masks."""
+masks; `ask` reads free phrasing (`models.phrasing`) and adds the answer kinds: how many,
+when, several objects."""
 
 from __future__ import annotations
 
@@ -12,15 +13,43 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
+from models.instances import MIN_INSTANCE_CELLS, instance_times
 from models.memory import SceneMemory
+from models.phrasing import QuestionError, QuestionKind, QuestionType, parse_question
 from service.engine import MemoryEngine
-from storage.conventions import MapGeometry
+from service.errors import Busy
+from service.schemas import (
+    AskRequest,
+    AskResponse,
+    CellBox,
+    CountAnswer,
+    CountedInstance,
+    FrameRef,
+    FrameSpan,
+    ObjectAnswer,
+    Parsed,
+    WhenAnswer,
+)
+from sim.questions import SEEN_FRACTION, intervals
+from storage.conventions import CATEGORIES, MapGeometry, category_id
 
-__all__ = ["AnswerQueue", "Region", "png_base64", "regions"]
+if TYPE_CHECKING:
+    from service.context import ServiceContext
+
+__all__ = [
+    "AnswerQueue",
+    "CategoryNotInModel",
+    "Region",
+    "RoomsNotSupported",
+    "ask",
+    "png_base64",
+    "regions",
+]
 
 log = logging.getLogger(__name__)
 
@@ -184,3 +213,132 @@ def regions(mask: np.ndarray, geom: MapGeometry, min_cells: int, limit: int) -> 
         out.append(Region((round(float(x), 4), round(float(y), 4)),
                           round(area * geom.cell_m**2, 6), cells))  # fmt: skip
     return out
+
+
+# -- the kinds of answers ---------------------------------------------------------------------
+class RoomsNotSupported(QuestionError):
+    def __init__(self, text: str) -> None:
+        super().__init__(
+            f"room questions are not supported yet ({text!r} names a room): the memory has no "
+            "room segmentation of the map; ask where the object is", reason="rooms_not_supported",
+        )  # fmt: skip
+
+
+class CategoryNotInModel(QuestionError):
+    def __init__(self, category: str, known: int) -> None:
+        super().__init__(
+            f"the loaded model knows {known} categories; {category!r} needs weights trained on "
+            f"{len(CATEGORIES)}", reason="category_not_in_model",
+        )  # fmt: skip
+        self.detail |= {"category": category, "model_categories": list(CATEGORIES[:known])}
+
+
+def _mask(b64: str) -> np.ndarray:
+    png = np.frombuffer(base64.b64decode(b64), np.uint8)
+    return cv2.imdecode(png, cv2.IMREAD_UNCHANGED) > 0
+
+
+def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> AskResponse:
+    """A question in free phrasing: parsed (422 for an unknown object, a sentence that is not
+    a question about a place, a room, or a category the loaded model was not trained on),
+    each object's template answered by `ServiceContext.ask`, and for counting and "when" the
+    answer's instances and sightings read off the memory the answer came from (asked again,
+    up to ``tries`` times, while an ingest moves the memory on meanwhile; 503 beyond)."""
+    t0 = time.perf_counter()
+    parsed = parse_question(req.question)
+    if parsed.kind in (QuestionKind.ROOM_OF, QuestionKind.ROOM_CONTENTS) or parsed.room:
+        raise RoomsNotSupported(req.question)
+    known = ctx.engine.pipeline.memory_model.config.num_classes - 1
+    for cat in parsed.categories:
+        if category_id(cat) > known:
+            raise CategoryNotInModel(cat, known)
+    templates = [parsed.template(c) for c in parsed.categories]
+    for _ in range(tries):
+        subs = [ctx.ask(tour_id, req.model_copy(update={"question": t})) for t in templates]
+        snap = ctx.memories.snapshot(tour_id)
+        if all(a.frames_in_memory == snap.frames for a in subs):
+            break
+    else:
+        raise Busy(f"the memory of tour {tour_id!r} changed while {tries} tries were answered")
+    first = subs[0]
+    update: dict = {
+        "question": req.question, "parsed": Parsed(type=parsed.type, category=parsed.category),
+        "kind": parsed.kind, "categories": list(parsed.categories), "templates": templates,
+    }  # fmt: skip
+    if parsed.kind in (QuestionKind.COUNT, QuestionKind.WHEN):
+        mask = _mask(first.topdown.png_base64)
+        if parsed.kind is QuestionKind.COUNT:
+            update["count"] = _count(ctx, tour_id, snap.state, mask)
+        else:
+            update["when"] = _when(ctx, tour_id, snap.state, mask, parsed.type)
+    if parsed.kind is QuestionKind.SEVERAL:
+        update["objects"] = [
+            ObjectAnswer(category=c, template=t, topdown=a.topdown, instances=a.instances,
+                         egocentric=a.egocentric)
+            for c, t, a in zip(parsed.categories, templates, subs, strict=True)
+        ]  # fmt: skip
+    update["elapsed_ms"] = round((time.perf_counter() - t0) * 1000.0, 2)
+    return first.model_copy(update=update)
+
+
+def _refs(ctx: ServiceContext, tour_id: str, frames: list[int]) -> dict[int, FrameRef]:
+    stamps = ctx.store.frame_stamps(tour_id, sorted(set(frames)))
+    return {i: FrameRef(index=i, stamp_ns=stamps.get(i)) for i in frames}
+
+
+def _count(ctx: ServiceContext, tour_id: str, state: SceneMemory, mask: np.ndarray) -> CountAnswer:
+    """The answer mask's instances (`models.instances.instance_times`: connected regions,
+    gaps of a cell bridged) of at least `MIN_INSTANCE_CELLS` cells, largest first."""
+    g, t = state.geom, state.temporal
+    bits = t.bits.reshape(g.rows, g.cols, -1)  # (rows, cols, n_bins / 8)
+    labels, sizes, first, last = instance_times(mask, bits, t.shift, t.n_frames)
+    keep = sorted((i for i in range(len(sizes)) if sizes[i] >= MIN_INSTANCE_CELLS),
+                  key=lambda i: -int(sizes[i]))  # fmt: skip
+    n = max(t.n_frames - 1, 0)
+    refs = _refs(ctx, tour_id, [min(int(first[i]), n) for i in keep]
+                 + [min(int(last[i]), n) for i in keep])  # fmt: skip
+    out = []
+    for i in keep:
+        rows, cols = np.nonzero(labels == i + 1)
+        r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+        x, y = g.cell_centre(rows, cols)
+        x0, y0 = g.origin_x + c0 * g.cell_m, g.origin_y + r0 * g.cell_m
+        box = CellBox(row0=r0, row1=r1, col0=c0, col1=c1, min_m=(round(x0, 4), round(y0, 4)),
+                      max_m=(round(x0 + (c1 - c0) * g.cell_m, 4),
+                             round(y0 + (r1 - r0) * g.cell_m, 4)))  # fmt: skip
+        out.append(CountedInstance(
+            centroid_m=(round(float(x.mean()), 4), round(float(y.mean()), 4)),
+            area_m2=round(int(sizes[i]) * g.cell_m**2, 6), box=box,
+            png_base64=png_base64(labels[r0:r1, c0:c1] == i + 1),
+            first_seen=refs[min(int(first[i]), n)], last_seen=refs[min(int(last[i]), n)],
+        ))  # fmt: skip
+    return CountAnswer(count=len(out), min_area_m2=round(MIN_INSTANCE_CELLS * g.cell_m**2, 6),
+                       instances=out)  # fmt: skip
+
+
+def _when(
+    ctx: ServiceContext, tour_id: str, state: SceneMemory, mask: np.ndarray, kind: QuestionType
+) -> WhenAnswer:
+    """When the answer's cells were observed, from the memory's per-cell time bins
+    (`models.temporal`): the bins in which more than `SEEN_FRACTION` of them were (any of
+    them, where no bin reaches that), as runs of frames."""
+    t = state.temporal
+    w = 1 << t.shift
+    cells = np.flatnonzero(mask.reshape(-1))
+    used = -(-t.n_frames // w)
+    seen = np.zeros(0, np.int64)
+    if cells.size and used:
+        on = np.unpackbits(t.bits[cells].numpy(), axis=1, bitorder="little")[:, :used]  # (N, used)
+        counts = on.sum(0)
+        hit = counts > SEEN_FRACTION * cells.size
+        seen = np.flatnonzero(hit if hit.any() else counts > 0)
+    if seen.size == 0:
+        return WhenAnswer(answer=None, first_seen=None, last_seen=None, spans=[], frame_step=w,
+                          source="memory")  # fmt: skip
+    n = t.n_frames - 1
+    runs = [(a * w, min(b * w + w - 1, n)) for a, b in intervals(seen)]
+    refs = _refs(ctx, tour_id, [f for run in runs for f in run])
+    spans = [FrameSpan(first=refs[a], last=refs[b]) for a, b in runs]
+    first, last = spans[0].first, spans[-1].last
+    return WhenAnswer(answer=first if kind is QuestionType.FIRST else last, first_seen=first,
+                      last_seen=last, spans=spans, frame_step=w, source="memory")  # fmt: skip

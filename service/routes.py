@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
+from service import answers
 from service._upload import MCAP_TYPES, media_type, receive_bytes, receive_to_file, require_mcap
 from service.auth import Tenant
 from service.context import ServiceContext
@@ -253,10 +254,15 @@ def delete_tour(ctx: Ctx, tour_id: TourId) -> Response:
 
 @router.post(
     "/tours/{tour_id}/ask", response_model=AskResponse, summary="ask a question",
-    responses=_errors(400, 404, 409, 422),
+    description="Free phrasing (docs/api.md, 'Questions'): where is X / show me X / is there "
+    "an X (a mask), how many Xs (`count`), when did you (first|last) see X (`when`), where "
+    "are X and Y (`objects`). 422 names an unknown object and the nearest categories, says "
+    "the forms understood for a sentence that is not a question about a place, and refuses "
+    "room questions (not supported yet) and categories the loaded model was not trained on.",
+    responses=_errors(400, 404, 409, 422, 503),
 )  # fmt: skip
 def ask(ctx: Ctx, tour_id: TourId, body: AskRequest) -> AskResponse:
-    return ctx.ask(tour_id, body)
+    return answers.ask(ctx, tour_id, body)
 
 
 @router.get(

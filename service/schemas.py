@@ -7,19 +7,24 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from models.pipeline import OutputSpace
-from models.question import QuestionType
+from models.question import QuestionKind, QuestionType
 from storage.tours import TourStatus
 
 __all__ = [
     "AskRequest",
     "AskResponse",
+    "CellBox",
+    "CountAnswer",
+    "CountedInstance",
     "EgocentricMask",
     "ErrorBody",
     "FrameRef",
+    "FrameSpan",
     "Health",
     "IngestProgress",
     "Instance",
     "MapPlacement",
+    "ObjectAnswer",
     "Parsed",
     "PartAck",
     "TopdownMask",
@@ -27,6 +32,7 @@ __all__ = [
     "TourOut",
     "TourPage",
     "UploadStatus",
+    "WhenAnswer",
 ]
 
 
@@ -116,11 +122,18 @@ class AskRequest(_Strict):
             "examples": [
                 {"question": "where did you last see the couch?", "output": "topdown"},
                 {"question": "where is my pillow?", "output": "egocentric", "frames": [0, 12]},
+                {"question": "how many chairs did you see?"},
+                {"question": "when did you last see the settee?"},
+                {"question": "show me the table and the chairs"},
             ]
         },
     )
 
-    question: str = Field(min_length=1, max_length=500)
+    question: str = Field(
+        min_length=1, max_length=500,
+        description="free phrasing about where things are (docs/api.md, 'Questions'): where "
+        "is X, show me / find X, is there an X, how many Xs, when did you (first|last) see X, "
+        "where are X and Y")  # fmt: skip
     output: OutputSpace = Field(default=OutputSpace.TOPDOWN, strict=False)  # a JSON string
     frames: list[int] | None = Field(
         default=None, description="egocentric: frames to draw the answer in (default: where "
@@ -156,17 +169,88 @@ class EgocentricMask(_Strict):
     png_base64: str
 
 
+class CellBox(_Strict):
+    """A box of map cells: rows ``row0 <= r < row1``, columns ``col0 <= c < col1``, and its
+    world corners in metres."""
+
+    row0: int
+    row1: int
+    col0: int
+    col1: int
+    min_m: tuple[float, float] = Field(description="world x, y of the box's outer corner")
+    max_m: tuple[float, float] = Field(description="world x, y of the opposite corner")
+
+
+class CountedInstance(_Strict):
+    centroid_m: tuple[float, float] = Field(description="world x, y in metres")
+    area_m2: float
+    box: CellBox
+    png_base64: str = Field(description="PNG, 0/255, of the instance's cells in its box "
+                            "(row r = map row box.row0 + r)")  # fmt: skip
+    first_seen: FrameRef | None
+    last_seen: FrameRef | None
+
+
+class CountAnswer(_Strict):
+    count: int = Field(description="instances of the object in the answer mask")
+    min_area_m2: float = Field(description="smaller connected regions are not counted")
+    instances: list[CountedInstance]
+
+
+class FrameSpan(_Strict):
+    first: FrameRef
+    last: FrameRef
+
+
+class WhenAnswer(_Strict):
+    answer: FrameRef | None = Field(
+        description="the sighting asked about: the last one (the first for 'first' questions)")
+    first_seen: FrameRef | None
+    last_seen: FrameRef | None
+    spans: list[FrameSpan] = Field(
+        description="runs of frames in which more than 10% of the answer's cells were observed "
+        "(any of its cells, when no frame observed that many)")  # fmt: skip
+    frame_step: int = Field(
+        description="the memory's time resolution in frames (1 while the tour has at most 256 "
+        "frames): frame indices are exact to this many frames")  # fmt: skip
+    source: str = Field(description="where the times come from: 'memory' (each map cell's "
+                        "observation bits, models.temporal)")  # fmt: skip
+
+
+class ObjectAnswer(_Strict):
+    category: str
+    template: str = Field(description="the question the model answered for this object")
+    topdown: TopdownMask
+    instances: list[Instance]
+    egocentric: list[EgocentricMask] | None
+
+
 class AskResponse(_Strict):
     question: str
     parsed: Parsed
     frames_in_memory: int
-    topdown: TopdownMask
+    topdown: TopdownMask = Field(description="the answer mask (the first object's, for "
+                                 "several objects: each one's is in objects)")  # fmt: skip
     instances: list[Instance]
     egocentric: list[EgocentricMask] | None
     # the answer probability at which a cell's pixels are in the egocentric masks
     egocentric_threshold: float | None = None
     model: str
     elapsed_ms: float
+    kind: QuestionKind = Field(
+        default=QuestionKind.WHERE,
+        description="what the question asks: where (a mask), count, when, several (one mask "
+        "per object)")  # fmt: skip
+    categories: list[str] = Field(default_factory=list,
+                                  description="every object asked about, in order")  # fmt: skip
+    templates: list[str] = Field(
+        default_factory=list,
+        description="the question engine's templates the model answered, one per object")
+    count: CountAnswer | None = Field(default=None, description="kind count: how many")
+    when: WhenAnswer | None = Field(default=None, description="kind when: the frames and time "
+                                    "stamps at which the answer was seen")  # fmt: skip
+    objects: list[ObjectAnswer] | None = Field(
+        default=None, description="kind several: each object's answer, in order")
 
 
 class ErrorBody(_Strict):

@@ -4,7 +4,11 @@
 
 // storage/conventions.py CATEGORIES, in order (tests/service/test_web.py checks they agree).
 const CATEGORIES = ["shelving", "drawers", "bed", "cushion", "fireplace", "sofa", "table",
-  "chair", "cabinet", "plant", "counter", "sink"];
+  "chair", "cabinet", "plant", "counter", "sink", "lamp", "tv", "fridge", "oven",
+  "washing_machine", "toilet", "bathtub", "shower", "piano", "mirror", "picture", "rug",
+  "radiator", "computer", "door", "window", "bin", "clock"];
+// "how many ...?" of a category: its words and the regular plural
+const plural = (c) => { const w = c.replace("_", " "); return /(s|sh|ch)$/.test(w) ? w : `${w}s`; };
 const CHUNK_BYTES = 4 << 20;
 const ANSWER_RGBA = [255, 40, 40, 170];
 const $ = (id) => document.getElementById(id);
@@ -250,6 +254,28 @@ async function maskLayer(canvas, pngBase64, flipY) {
 const seenText = (s) => (s ? `frame ${s.index}` +
   (s.stamp_ns != null ? ` (${(s.stamp_ns / 1e9).toFixed(1)} s)` : "") : "–");
 
+// The count, the times or the objects of an answer, in words ("" for a plain where-question).
+function answerDetail(a) {
+  if (a.count) {
+    const c = a.count;
+    return `${c.count} counted (regions of at least ${c.min_area_m2.toFixed(2)} m²)` +
+      (c.instances.length ? ": " + c.instances.map((r, k) => `#${k + 1} at ` +
+        `${r.centroid_m[0].toFixed(2)}, ${r.centroid_m[1].toFixed(2)} m`).join("; ") : "");
+  }
+  if (a.when) {
+    const w = a.when;
+    if (!w.answer) return "not seen in any frame";
+    const spans = w.spans.map((s) => (s.first.index === s.last.index ? seenText(s.first)
+      : `${seenText(s.first)} to ${seenText(s.last)}`)).join("; ");
+    return `${a.parsed.type === "first" ? "first" : "last"} seen at ${seenText(w.answer)}; ` +
+      `seen in ${spans}` + (w.frame_step > 1 ? ` (to ${w.frame_step} frames)` : "");
+  }
+  if (a.objects) {
+    return a.objects.map((o) => `${o.category}: ${o.instances.length} region(s)`).join("; ");
+  }
+  return "";
+}
+
 async function ask(question) {
   clearError();
   const id = current;
@@ -261,11 +287,26 @@ async function ask(question) {
     });
     if (id !== current) return;
     if (a.frames_in_memory !== mapFrames) await showMap(id, a.frames_in_memory);
-    const cells = await maskLayer($("overlay"), a.topdown.png_base64, true);
+    let cells = await maskLayer($("overlay"), a.topdown.png_base64, true);
+    if (a.objects && a.objects.length > 1) {  // several objects: every one's mask
+      const g = $("overlay").getContext("2d");
+      for (const o of a.objects.slice(1)) {
+        const layer = document.createElement("canvas");
+        await maskLayer(layer, o.topdown.png_base64, true);
+        g.drawImage(layer, 0, 0);
+      }
+      const d = g.getImageData(0, 0, $("overlay").width, $("overlay").height).data;
+      cells = 0;
+      for (let i = 3; i < d.length; i += 4) cells += d[i] > 0;
+    }
     placeOverlay();
     $("answer").dataset.cells = String(cells);
-    $("answer-title").textContent = `${a.parsed.type} question about the ${a.parsed.category}: ` +
-      `${a.instances.length} region(s), ${cells} cells, ${a.elapsed_ms.toFixed(0)} ms`;
+    const what = (a.categories && a.categories.length ? a.categories : [a.parsed.category])
+      .join(" and the ");
+    $("answer-title").textContent = `${a.kind || "where"} (${a.parsed.type}) question about ` +
+      `the ${what}: ${a.instances.length} region(s), ${cells} cells, ` +
+      `${a.elapsed_ms.toFixed(0)} ms`;
+    $("answer-detail").textContent = answerDetail(a);
     const body = $("instances").tBodies[0];
     body.replaceChildren();
     a.instances.forEach((r, k) => {
@@ -342,7 +383,8 @@ function init() {
   const list = $("suggestions");
   for (const c of CATEGORIES) {
     for (const q of [`where did you see the ${c}?`, `where did you first see the ${c}?`,
-      `where did you last see the ${c}?`]) {
+      `where did you last see the ${c}?`, `how many ${plural(c)} did you see?`,
+      `when did you last see the ${c}?`]) {
       const o = document.createElement("option");
       o.value = q;
       list.append(o);
