@@ -9,9 +9,12 @@ to a frame's pixels.
 
 A pipeline runs on one device (``Pipeline(..., device=)``, `Pipeline.to`; `models.device`
 resolves the ``--device`` setting): its modules, the memories it makes (`new_state`) and the
-frames it reads (`prepare_frames` moves each batch there, once) live on it; answers come back
-on the CPU, where the service makes masks and PNGs of them. Memories are saved from CPU copies
-(`SceneMemory.save`), so a memory made on one device loads on another.
+frames it reads (`prepare_frames` moves each batch there, once) live on it, and
+`update_memory` takes a memory there (`memory_on`). Answers read a memory on either device
+(on the CPU, what the questions share is moved once per memory version: the service publishes
+CPU copies, which the masks, the time bins and the files read) and come back on the CPU.
+Memories are saved from CPU copies (`SceneMemory.save`), so one made on one device loads on
+another.
 
 Frames wider than ``PipelineConfig.working_width`` are read at that width (`prepare_frames`):
 colour averaged over each block of pixels, depth sampled (never mixed across holes), the
@@ -60,7 +63,7 @@ from models.question import (
     parse_question,
     question_category_ids,
 )
-from models.temporal import N_SEGMENTS
+from models.temporal import N_SEGMENTS, TemporalState
 from storage.conventions import CELL_M, Intrinsics, MapGeometry
 
 __all__ = [
@@ -271,16 +274,19 @@ def blended_map(
     weight: float,
     box: tuple[int, int, int, int] | None = None,
     class_weights: Sequence[float] = (),
+    device: torch.device | None = None,
 ) -> torch.Tensor:
     """(1, K, rows, cols) ``(1 - weight) * decoded() + weight * state.evidence_probs(box)``,
     the map the answers read (`PipelineConfig.evidence_weight`); ``decoded()``, the decoder's
     class probabilities on the same cells, is called only when its share is not 0, and alone
     for a memory without evidence. With ``class_weights`` (K,) each cell's probabilities are
-    multiplied by them and renormalised (`reweigh_classes`)."""
+    multiplied by them and renormalised (`reweigh_classes`). ``device``: where ``decoded()``
+    is (the evidence moved there; None: the memory's)."""
     if weight <= 0 or state.evidence is None:
         m = decoded()
     else:
         ev = state.evidence_probs(box)
+        ev = ev if device is None else ev.to(device)
         m = ev if weight >= 1 else (1 - weight) * decoded() + weight * ev
     return reweigh_classes(m, class_weights) if len(class_weights) else m
 
@@ -565,13 +571,27 @@ class Pipeline:
         return project(feats, frames.depth_m, frames.intr, frames.c2w, state.geom,
                        self.cfg.max_depth_m, self.cfg.max_above_camera_m, up, lifted)  # fmt: skip
 
+    def memory_on(
+        self, state: SceneMemory, device: torch.device | str | None = None, copy: bool = False
+    ) -> SceneMemory:
+        """``state`` on ``device`` (by default the pipeline's): itself when it is there and
+        not ``copy``, else a copy there (every tensor; the derived ``cache`` starts empty)."""
+        dev = self.device if device is None else torch.device(device)
+        if state.features.device == dev:
+            return state.copy() if copy else state
+        t, ev = state.temporal, state.evidence
+        return SceneMemory(state.geom, state.features.to(dev), state.observed.to(dev),
+                           TemporalState(t.bits.to(dev), t.shift, t.n_frames),
+                           None if state.top_mm is None else state.top_mm.to(dev),
+                           None if ev is None else ev.to(dev))  # fmt: skip
+
     @torch.no_grad()
     def update_memory(self, state: SceneMemory, frames: Frames) -> SceneMemory:
         """Add frames to a tour's memory (in place; returned for chaining); the frames on any
         device and at any resolution (`prepare_frames`), the memory on the pipeline's."""
         if state.features.device != self.device:
             raise ValueError(f"the memory is on {state.features.device}, the pipeline on "
-                             f"{self.device}: load it with device='{self.device}'")  # fmt: skip
+                             f"{self.device}: move it there (memory_on)")  # fmt: skip
         for lo in range(0, len(frames), self.cfg.encode_batch):
             part = self.prepare_frames(frames.slice(lo, lo + self.cfg.encode_batch))
             self.add_encoded(state, part, *self.encode_for_memory(part))
@@ -598,12 +618,12 @@ class Pipeline:
         x = state.feature_map()
         if box is not None:
             x = x[..., box[0] : box[1], box[2] : box[3]]
-        parts = [x]
+        parts = [x.to(self.device)]
         if self.cfg.use_temporal:
-            parts.append(state.temporal_map(self.cfg.n_segments, box))
+            parts.append(state.temporal_map(self.cfg.n_segments, box).to(self.device))
         if self.cfg.semantic_input:  # bf16 on the fast path, as the LingUNet after it
             parts.append(self.class_probs(state, box))
-        return torch.cat(parts, dim=1) if len(parts) > 1 else x
+        return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
     def class_probs(
         self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
@@ -614,7 +634,7 @@ class Pipeline:
         if box is not None:
             obs = obs[box[0] : box[1], box[2] : box[3]]
         with self._autocast():
-            return self.memory_model.class_probs(x, obs)
+            return self.memory_model.class_probs(x.to(self.device), obs.to(self.device))
 
     def answer_map(
         self, state: SceneMemory, box: tuple[int, int, int, int] | None = None
@@ -624,7 +644,8 @@ class Pipeline:
         evidence; the decoder's alone for a memory without evidence), zero off the observed
         cells; ``box`` as `memory_input`."""
         return blended_map(lambda: self.class_probs(state, box).float(), state,
-                           self.cfg.evidence_weight, box, self.cfg.class_weights)  # fmt: skip
+                           self.cfg.evidence_weight, box, self.cfg.class_weights,
+                           self.device)  # fmt: skip
 
     def answer_priors(self, log_odds: torch.Tensor | None, questions: list[str]):
         """(Q, rows, cols) float32 each question's prior for a LingUNet with
@@ -696,7 +717,8 @@ class Pipeline:
         memory, computed once and kept in ``state.cache``; None when
         nothing was observed."""
         key = (state.temporal.n_frames, state.geom, self.fast, self.uses_timing,
-               self.cfg.evidence_weight, self.cfg.class_weights)  # fmt: skip
+               self.cfg.evidence_weight, self.cfg.class_weights, self.device,
+               self.autocast_dtype)  # fmt: skip
         slot = ("answer", id(self.lingunet))  # pipelines sharing a memory keep their own
         hit = state.cache.get(slot)
         if hit is not None and hit[0] == key:
@@ -721,9 +743,10 @@ class Pipeline:
             decoded = self.answer_map(state, box)
         if self.lingunet.config.decoder_prior:  # kept as the encoding (bf16: 26 MB at 1000^2)
             odds = decoder_prior_logits(decoded).to(enc[0].dtype)
+        crop = obs[box[0] : box[1], box[2] : box[3]].to(self.device)
         if self.uses_timing:  # the decoded map, 0 off the observed cells
-            labels = decoded[0].argmax(0) * obs[box[0] : box[1], box[2] : box[3]]
-        value = (box, enc, obs[box[0] : box[1], box[2] : box[3]].float(), odds, labels)
+            labels = decoded[0].argmax(0) * crop
+        value = (box, enc, crop.float(), odds, labels)
         state.cache[slot] = (key, value)
         return value
 
@@ -755,9 +778,10 @@ class Pipeline:
                 odds = decoder_prior_logits(decoded)
             prior = self.answer_priors(odds, questions)
             logits = self.lingunet.answer_batch(self.memory_input(state), q, prior)
-            obs = state.observed_map().to(logits.dtype)
+            seen = state.observed_map().to(self.device)
+            obs = seen.to(logits.dtype)
             if self.uses_timing:
-                labels = decoded[0].argmax(0) * state.observed_map()
+                labels = decoded[0].argmax(0) * seen
                 probs = torch.sigmoid(logits) * obs
                 logits = logits + self.timing_logits(state, questions, labels, probs=probs)
             return (torch.sigmoid(logits) * obs).cpu()  # (Q, rows, cols)

@@ -489,7 +489,7 @@ def test_a_pipeline_runs_where_it_is_told_and_refuses_a_memory_elsewhere() -> No
     assert pipe.new_state().features.device.type == "cpu"
     elsewhere = SceneMemory.create(pipe.memory_model.config.mem_dim, None,
                                    pipe.cfg.temporal_bins, "meta")  # fmt: skip
-    with pytest.raises(ValueError, match="the memory is on meta, the pipeline on cpu"):
+    with pytest.raises(ValueError, match="the memory is on meta, the pipeline on cpu: move it"):
         pipe.update_memory(elsewhere, random_frames(1))
 
 
@@ -497,7 +497,9 @@ def test_a_saved_memory_reloads_on_either_device_with_the_same_answers(
     tmp_path, device: torch.device
 ) -> None:
     """test that a memory made on the pipeline's device, saved (from CPU copies) and loaded on
-    the CPU and on that device, holds the same tensors and gives the same answers."""
+    the CPU and on that device, holds the same tensors and gives the same answers, read where
+    it is (a CPU memory answered by a pipeline on the device: the service's published copy),
+    and that `memory_on` copies it there and back unchanged."""
     from models.memory import SceneMemory
 
     pipe = tiny_pipeline().to(device)
@@ -511,7 +513,13 @@ def test_a_saved_memory_reloads_on_either_device_with_the_same_answers(
         assert back.features.device.type == where.type and back.geom == state.geom
         assert torch.equal(back.features.cpu(), state.features.cpu())
         assert torch.equal(back.temporal.bits.cpu(), state.temporal.bits.cpu())
-        assert torch.equal(pipe.answer_many(_on(back, device), qs), want)
+        assert torch.allclose(pipe.answer_many(back, qs), want, atol=1e-6)
+        there = pipe.memory_on(back)
+        assert there.features.device.type == device.type
+        assert torch.equal(pipe.answer_many(there, qs), want)
+        home = pipe.memory_on(there, "cpu", copy=True)
+        assert home is not there and torch.equal(home.features, back.features.cpu())
+        assert torch.equal(home.top_mm, back.top_mm.cpu())
     cpu = Pipeline.random_init(*_tiny_parts(), device="cpu")
     cpu.encoder.load_state_dict(pipe.encoder.state_dict())  # the same weights on the CPU
     cpu.memory_model.load_state_dict(pipe.memory_model.state_dict())
