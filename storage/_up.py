@@ -124,6 +124,10 @@ class DepthEvidence:
         if slot is not None:
             self.add(slot, depth_m, intr, c2w)
 
+    def __len__(self) -> int:
+        """The frames sampled."""
+        return len(self._samples)
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) world points, (N, 3) their unit normals facing the camera (NaN: none)."""
         if not self._samples:
@@ -249,7 +253,8 @@ def _directions(normals: np.ndarray, cfg: UpConfig, rng: np.random.Generator) ->
 def _floor_for(
     up: np.ndarray, pts: np.ndarray, nrm: np.ndarray, centres: np.ndarray, cfg: UpConfig
 ) -> FloorPlane | None:
-    """The largest plane with almost nothing under it were ``up`` up; None without a plane."""
+    """The largest plane with almost nothing under it were ``up`` up (else the largest plane,
+    which is no floor); None without a plane."""
     cos = math.cos(math.radians(cfg.normal_deg))
     facing = pts[np.nan_to_num(nrm @ up) > cos]  # (F, 3) points of surfaces facing up
     if len(facing) < 0.01 * len(pts):
@@ -278,7 +283,9 @@ def _floor_for(
         cam_h = centres @ n - off
         plane = FloorPlane(n, off, float(on.mean()), below, float(np.median(cam_h)),
                            float(np.mean(cam_h > cfg.below_m)))  # fmt: skip
-        if below <= cfg.max_below and (best is None or plane.support > best.support):
+        # the largest with nothing below; without one, the largest (to name in an error)
+        ok, best_ok = below <= cfg.max_below, best is not None and best.below <= cfg.max_below
+        if best is None or (ok and not best_ok) or (ok == best_ok and plane.support > best.support):
             best = plane
     return best
 
@@ -317,6 +324,8 @@ def find_up(
     def refuse(reason: str, planes: list[FloorPlane]) -> UpNotFound:
         cands = [f"{k} {v}" for k, v in evidence.items()]
         cands += [p.describe() for p in sorted(planes, key=lambda p: -p.support)[:4]]
+        if not planes:
+            cands.append(f"no plane among {len(pts)} depth points of {len(depth)} frames")
         return UpNotFound(f"up=auto: {reason}; candidates: " + "; ".join(cands))
 
     if len(pts) == 0 or np.isfinite(nrm[:, 0]).sum() < 100:
@@ -328,7 +337,10 @@ def find_up(
             p = _floor_for(up, pts, nrm, centres, cfg)
             if p is not None:
                 planes.append(p)
-    near = [p for p in planes if _angle_deg(p.up, prior) <= tol and p.cameras_above >= 0.95]
+    near = [
+        p for p in planes if _angle_deg(p.up, prior) <= tol and p.cameras_above >= 0.95
+        and p.below <= cfg.max_below
+    ]  # fmt: skip
     if not near:
         raise refuse(f"no floor found: no plane with the cameras above it and nothing below "
                      f"it lies within {tol:.0f}° of the {name}", planes)  # fmt: skip

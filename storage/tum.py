@@ -78,6 +78,7 @@ class TumSummary:
     notes: list[str] = field(default_factory=list)
     up_axis: list[float] | None = None  # up=auto: the up found, in the sequence's world
     up_evidence: dict[str, str] = field(default_factory=dict)  # up=auto: what it rests on
+    floor_z_m: float | None = None  # up=auto: the floor's height in the tour's world
 
 
 def parse_camera(text: str) -> tuple[float, float, float, float]:
@@ -263,6 +264,7 @@ def import_tum(
         est = _find_up(folder, opts, picked, disc)
         s.up_axis = [round(float(v), 4) for v in est.up]
         s.up_evidence = est.evidence
+        s.floor_z_m = round(est.floor.height_m, 4)
         up[:3, :3] = rotation_to_z_up(-est.up)
     elif picked:
         up[:3, :3] = up_rotation(opts.up, [p[3] for p in picked])
