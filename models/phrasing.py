@@ -349,7 +349,8 @@ def _unknown_object(toks: list[str], known: frozenset[str]) -> str | None:
     i = 0
     while i < len(toks):
         if toks[i] in _DETERMINERS:
-            j, unknown = i + 1, []
+            j = i + 1
+            unknown: list[str] = []
             while (
                 j < len(toks)
                 and toks[j] not in _DETERMINERS

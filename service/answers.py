@@ -234,8 +234,11 @@ class CategoryNotInModel(QuestionError):
 
 
 def _mask(b64: str) -> np.ndarray:
-    png = np.frombuffer(base64.b64decode(b64), np.uint8)
-    return cv2.imdecode(png, cv2.IMREAD_UNCHANGED) > 0
+    """(rows, cols) bool of a `png_base64` mask."""
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:  # our own PNG: cannot happen unless the encoder broke
+        raise ValueError("cannot decode the answer's PNG mask")
+    return np.asarray(img) > 0
 
 
 def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> AskResponse:
@@ -253,6 +256,7 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
         if category_id(cat) > known:
             raise CategoryNotInModel(cat, known)
     templates = [parsed.template(c) for c in parsed.categories]
+    assert parsed.category is not None  # only room questions name no object
     for _ in range(tries):
         subs = [ctx.ask(tour_id, req.model_copy(update={"question": t})) for t in templates]
         snap = ctx.memories.snapshot(tour_id)
