@@ -141,7 +141,9 @@ _FRAME = _wordlist(
     "those it its them they located location exactly so ok okay hey please just again then "
     "total house home flat apartment anywhere room rooms furniture things thing objects object "
     "everything anything stuff contains contain containing with not cannot am remember tour "
-    "during whole entire to out up from here also our your most"
+    "during whole entire to out up from here also our your most "
+    # where things stand, so that "on the wall" is no typo of "in the hall"
+    "wall walls floor corner side top bottom near next beside behind under over left right"
 )
 # unknown words that are close to a category in meaning, for the 422's suggestions
 _RELATED = {
@@ -236,6 +238,7 @@ def _distance(a: str, b: str) -> int:
 def _words(text: str) -> list[str]:
     """Lower-case words with contractions spelled out ("where's" -> "where is")."""
     s = text.lower().replace("\u2019", "'").replace("`", "'")
+    s = re.sub(r"\b[a-z](?:\.[a-z])+\b\.?", lambda m: m.group(0).replace(".", ""), s)  # t.v.
     for pattern, repl in _CONTRACTIONS:
         s = re.sub(pattern, repl, s)
     return re.findall(r"[a-z]+", s)

@@ -78,6 +78,9 @@ def test_free_phrasing_normalises_to_the_template() -> None:
         "where did you last see the tv?", "where did you last see the sofa?"]  # fmt: skip
     assert parse_question("when did you see the loo?").template() == (
         "where did you last see the toilet?")  # fmt: skip
+    assert parse_question("where's the T.V.?").category == "tv"  # letters with dots
+    on_wall = parse_question("where did you see the picture on the wall?")
+    assert (on_wall.category, on_wall.room) == ("picture", None)  # the wall is no hall
 
 
 def test_an_unknown_object_is_named_with_the_nearest_categories() -> None:
