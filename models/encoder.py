@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models._checkpoint import Checkpointable
-from storage.conventions import NUM_CLASSES, Intrinsics
+from storage.conventions import PAPER_NUM_CLASSES, Intrinsics
 
 __all__ = ["BasicBlock", "EncoderConfig", "RGBDEncoder", "height_above_camera"]
 
@@ -61,7 +61,7 @@ class EncoderConfig:
     stem_width: int = 32
     feat_dim: int = 64
     out_stride: int = 2
-    num_classes: int = NUM_CLASSES
+    num_classes: int = PAPER_NUM_CLASSES  # void + the categories it knows (checkpoints keep theirs)
     input_scale: float = 1.0
     feat_upsample: int = 1
     height_input: bool = False

@@ -40,7 +40,7 @@ from torch import nn
 from models._checkpoint import Checkpointable
 from models.projection import Projection
 from models.temporal import N_SEGMENTS, TemporalState
-from storage.conventions import CELL_M, NUM_CLASSES, MapGeometry
+from storage.conventions import CELL_M, PAPER_NUM_CLASSES, MapGeometry
 
 __all__ = [
     "EVIDENCE_SCALE",
@@ -371,7 +371,7 @@ class MemoryConfig:
     mem_dim: int = 64
     decoder_widths: tuple[int, ...] = (64, 48, 48)
     first_kernel: int = 7
-    num_classes: int = NUM_CLASSES
+    num_classes: int = PAPER_NUM_CLASSES  # void + the categories it knows (checkpoints keep theirs)
     batch_norm: bool = True
     context_widths: tuple[int, ...] = ()
     height_input: bool = False

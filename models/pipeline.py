@@ -64,7 +64,7 @@ from models.question import (
     question_category_ids,
 )
 from models.temporal import N_SEGMENTS, TemporalState
-from storage.conventions import CELL_M, Intrinsics, MapGeometry
+from storage.conventions import CELL_M, Intrinsics, MapGeometry, categories_for
 
 __all__ = [
     "CudaPrecision",
@@ -346,6 +346,7 @@ class Pipeline:
     module doc)."""
 
     fast: bool  # the fast path is on (`set_fast`)
+    categories = property(lambda s: categories_for(s.memory_model.config.num_classes))  # known
     device: torch.device  # where the modules, the memories and the frames live (`to`)
     cuda_precision: CudaPrecision  # the fast path's autocast on CUDA
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from storage.conventions import CATEGORIES, map_to_image
+from storage.conventions import PAPER_NUM_CLASSES, categories_for, map_to_image
 
 __all__ = ["PALETTE", "jpeg", "semantic_map_png"]
 
@@ -15,6 +15,11 @@ PALETTE = np.array(
         (200, 200, 200), (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40),
         (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34),
         (23, 190, 207), (174, 199, 232), (255, 187, 120),
+        # the 18 categories after the paper's 12 (lamp ... clock)
+        (255, 215, 0), (0, 0, 139), (176, 224, 230), (188, 143, 143), (0, 206, 209),
+        (245, 245, 220), (70, 130, 180), (0, 128, 128), (25, 25, 25), (192, 192, 255),
+        (255, 99, 71), (128, 0, 0), (210, 105, 30), (0, 255, 127), (160, 82, 45),
+        (135, 206, 250), (85, 107, 47), (255, 0, 255),
     ],
     np.uint8,
 )  # fmt: skip
@@ -24,11 +29,17 @@ _ROW_PX, _LEGEND_W = 18, 130
 
 def semantic_map_png(
     classes: np.ndarray, observed: np.ndarray, path_cells: np.ndarray | None = None,
-    legend: bool = True,
+    legend: bool = True, num_classes: int | None = None,
 ) -> bytes:  # fmt: skip
     """classes, observed: (rows, cols); world +y up in the image, legend on the right unless
     ``legend`` is False (then pixel (x, y) is map cell (rows - 1 - y, x)). ``path_cells``:
-    (N, 2) float (row, col) of the camera path, drawn as a line with its start and end."""
+    (N, 2) float (row, col) of the camera path, drawn as a line with its start and end.
+    The legend lists void and the categories of a ``num_classes`` model (default: the
+    paper's 12, or all 30 when ``classes`` holds one of the others)."""
+    if num_classes is None:
+        paper = classes.max(initial=0) < PAPER_NUM_CLASSES
+        num_classes = PAPER_NUM_CLASSES if paper else len(PALETTE)
+    known = categories_for(num_classes)
     rgb = PALETTE[classes]  # (rows, cols, 3)
     rgb[~observed] = UNSEEN
     img = np.ascontiguousarray(map_to_image(rgb))  # north up
@@ -41,12 +52,12 @@ def semantic_map_png(
         cv2.circle(img, tuple(int(v) for v in pts[-1]), 3 * thick, (220, 0, 0), -1)
     if not legend:
         return _png(img)
-    h = max(img.shape[0], _ROW_PX * (len(CATEGORIES) + 2))
+    h = max(img.shape[0], _ROW_PX * (len(known) + 2))
     canvas = np.full((h, img.shape[1] + _LEGEND_W, 3), 255, np.uint8)
     canvas[: img.shape[0], : img.shape[1]] = img
     x0 = img.shape[1] + 6
     entries = [("unseen", UNSEEN), ("void", PALETTE[0])]
-    entries += [(name, PALETTE[i + 1]) for i, name in enumerate(CATEGORIES)]
+    entries += [(name, PALETTE[i + 1]) for i, name in enumerate(known)]
     for k, (name, colour) in enumerate(entries):
         y = 4 + k * _ROW_PX
         cv2.rectangle(canvas, (x0, y), (x0 + 12, y + 12), tuple(int(c) for c in colour), -1)

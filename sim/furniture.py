@@ -1,5 +1,11 @@
 """Furniture for the synthetic houses: a curated allow-list of Sweet Home 3D models, their
-train/val/test pools, a mesh loader, and procedural cushions and kitchen counters.
+train/val/test pools, a mesh loader, and procedural cushions and kitchen counters (and, in
+``sim.standins``, the stand-ins for the categories the catalog lacks: showers, bathtubs,
+pianos, mirrors, wall pictures and clocks, door leaves, windows).
+
+Besides the 30 categories the list holds **clutter** (``CLUTTER``: books, cups, keyboards,
+bowls, ... on tables, desks and counters), which ground truth labels void. Each model has a
+``Mount``: where the placer puts it (on the floor, on a wall, on a host's top surface, ...).
 
 The models come from Debian's ``sweethome3d-furniture`` package (five ``.sh3f`` zip libraries,
 CC0 / CC-BY 3.0; see ``docs/assets.md``). The library's room categories ("Living room", ...) are
@@ -19,6 +25,7 @@ import hashlib
 import logging
 import zipfile
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import NamedTuple
 
@@ -30,9 +37,11 @@ from sim.mesh import Material, Mesh, MeshPart
 from storage.conventions import CATEGORIES
 
 __all__ = [
+    "CLUTTER",
     "DEFAULT_FURNITURE_DIR",
     "POOLS",
     "FurnitureModel",
+    "Mount",
     "catalog",
     "load_mesh",
     "make_counter",
@@ -46,6 +55,19 @@ log = logging.getLogger(__name__)
 DEFAULT_FURNITURE_DIR = "/usr/share/sweethome3d/furniture"
 POOLS: tuple[str, ...] = ("train", "val", "test")
 PROCEDURAL = "procedural"
+CLUTTER = "clutter"  # small things on surfaces that are none of the categories: labelled void
+
+
+class Mount(StrEnum):
+    """Where a model goes (``sim.placement``)."""
+
+    FLOOR = "floor"  # stands on the floor (``against_wall`` or free)
+    WALL = "wall"  # hangs on a wall, its back (+y) on it, at a height the placer picks
+    SURFACE = "surface"  # stands on a host's top (a table, desk, counter, chest, cabinet)
+    RUG = "rug"  # lies on the floor, under whatever stands there
+    DOOR = "door"  # an open leaf at a door opening
+    WINDOW = "window"  # on an outside wall
+
 MAX_TEXTURE_PX = 512
 GLASS_OPACITY = 0.5  # materials less opaque than this are drawn opaque with a glass tint
 _GLASS_RGB = (0.72, 0.80, 0.84)
@@ -53,7 +75,12 @@ _GLASS_RGB = (0.72, 0.80, 0.84)
 # Classes whose pieces stand with their back to a wall (tables, chairs, plants, cushions do not).
 _AGAINST_WALL = frozenset(
     {"bed", "sofa", "shelving", "drawers", "cabinet", "fireplace", "counter", "sink"}
+    | {"fridge", "oven", "washing_machine", "toilet", "bathtub", "shower", "piano", "radiator"}
+    | {"bin", "tv", "mirror", "picture", "clock", "window"}
 )
+# the mount of a category's models unless its pick says otherwise
+_MOUNTS = {"rug": Mount.RUG, "door": Mount.DOOR, "window": Mount.WINDOW, "mirror": Mount.WALL,
+           "computer": Mount.SURFACE, CLUTTER: Mount.SURFACE}  # fmt: skip
 
 # Library file stem -> (library name, licence); the licence texts are each zip's LICENSE.TXT.
 _LIBRARIES: dict[str, tuple[str, str]] = {
@@ -87,6 +114,7 @@ class FurnitureModel:
     creator: str
     license: str
     pool: str
+    mount: Mount = Mount.FLOOR
 
 
 class _Pick(NamedTuple):
@@ -96,6 +124,7 @@ class _Pick(NamedTuple):
     category: str
     ignore_rotation: bool = False  # the catalog's modelRotation distorts the model (see _ALLOW)
     against_wall: bool | None = None  # None: the class default
+    mount: Mount | None = None  # None: the class default (`_MOUNTS`, else the floor)
 
 
 # The curated allow-list, chosen by reading names and sizes and checking renders of each model
@@ -293,6 +322,100 @@ _ALLOW: tuple[_Pick, ...] = (
     _Pick(_B + "modernVanity", "sink"),
 )
 
+# The 18 categories added after the paper's 12 (and the clutter), chosen by name, size and
+# triangle count (<= 40k; left out: the Blend Swap CC-BY bath (61k), large stove (79k), radio
+# (44k), cuckoo clock (40.4k); hanging and ceiling lights, which would cover tables in the
+# top-down map; doors and windows made to be cut into walls). Table lamps, TVs on a stand,
+# computers, photo frames and the alarm clock stand on a host's top; a dryer counts as a
+# washing machine (the same box from above and in front).
+_F, _W = Mount.FLOOR, Mount.WALL
+_U = Mount.SURFACE
+_ALLOW_MORE: tuple[_Pick, ...] = (
+    # lamp
+    _Pick(_K + "pedestal-vase-lamp", "lamp", mount=_F),
+    _Pick(_S + "little_lamp3", "lamp", mount=_F),
+    _Pick(_S + "livingroom_lamp1", "lamp", mount=_F),
+    _Pick(_S + "living_lamp", "lamp", mount=_F),
+    _Pick(_B + "desklamp", "lamp", mount=_U),
+    _Pick(_Y + "lamp", "lamp", mount=_U),
+    _Pick(_Y + "campingLamp", "lamp", mount=_U),
+    _Pick(_S + "desk_lamp1", "lamp", mount=_U),
+    _Pick(_S + "desk_lamp2", "lamp", mount=_U),
+    _Pick(_S + "little_lamp1", "lamp", mount=_U),
+    _Pick(_S + "little_lamp2", "lamp", mount=_U),
+    _Pick(_S + "table_lamp", "lamp", mount=_U),
+    # tv
+    _Pick(_B + "led_tv", "tv", mount=_U),
+    _Pick(_S + "tv", "tv", mount=_U),
+    _Pick(_S + "wall-flat-tv", "tv", mount=_W),
+    # fridge
+    _Pick(_B + "refrigerator", "fridge"),
+    _Pick(_B + "largeFridge", "fridge"),
+    _Pick(_K + "fridge", "fridge"),
+    _Pick(_S + "chest-freezer", "fridge"),
+    # oven
+    _Pick(_B + "doubleOven", "oven"),
+    _Pick(_B + "oven", "oven"),
+    _Pick(_K + "propane-stove", "oven"),
+    _Pick(_S + "small-oven", "oven", mount=_U),
+    # washing_machine
+    _Pick(_Y + "washing_machine", "washing_machine"),
+    _Pick(_S + "clothes_washing_machine", "washing_machine"),
+    _Pick(_S + "dryer_machine", "washing_machine"),
+    # toilet
+    _Pick(_B + "toiletsUnit", "toilet"),
+    _Pick(_Y + "toilets_unit_jay_hardy", "toilet"),
+    _Pick(_Y + "modernToilet", "toilet"),
+    # bathtub
+    _Pick(_S + "corner_bathtub", "bathtub"),
+    _Pick(_S + "islandBath", "bathtub"),
+    # shower
+    _Pick(_B + "showerStall", "shower"),
+    # piano
+    _Pick(_B + "pianoAQueue", "piano", against_wall=False),
+    _Pick(_Y + "piano", "piano"),
+    # picture
+    _Pick(_S + "frame1", "picture", mount=_U),
+    _Pick(_S + "frame2", "picture", mount=_U),
+    # rug
+    _Pick(_K + "oriental-rug", "rug"),
+    _Pick(_S + "round-carpet", "rug"),
+    _Pick(_K + "bathmat", "rug"),
+    _Pick(_S + "doormat", "rug"),
+    # radiator
+    _Pick(_B + "radiator1", "radiator"),
+    _Pick(_B + "radiator2", "radiator"),
+    _Pick(_B + "radiator", "radiator"),
+    _Pick(_B + "radiator3", "radiator"),
+    _Pick(_Y + "bathroomRadiator", "radiator"),
+    _Pick(_Y + "modernRadiator", "radiator"),
+    _Pick(_Y + "radiatorAndTowels", "radiator"),
+    # computer
+    _Pick(_Y + "laptop", "computer"),
+    _Pick(_K + "apple-ibook-2001", "computer"),
+    _Pick(_K + "apple-imac-1998", "computer"),
+    _Pick(_S + "apple_pc", "computer"),
+    _Pick(_S + "tablet", "computer"),
+    # bin
+    _Pick(_B + "dustbin", "bin"),
+    _Pick(_K + "bullet-trash-can", "bin"),
+    _Pick(_K + "recycling-bin", "bin"),
+    _Pick(_K + "residential-trashcan", "bin"),
+    # clock
+    _Pick(_Y + "clock", "clock", mount=_U),
+    # clutter (void)
+    *(_Pick(k, CLUTTER) for k in (
+        _Y + "book", _K + "newspaper", _B + "caffe_final", _Y + "coffee_cup", _K + "coffee-mug",
+        _B + "plasticCup", _Y + "glass", _K + "12-oz-glass", _K + "MIDI-keyboard", _S + "phone",
+        _S + "penbox", _S + "vase1", _S + "vase2", _S + "jar", _K + "bowl", _S + "bowl",
+        _S + "bowlWithFruits", _K + "bread-plate", _K + "plate-and-ustensils", _S + "toaster",
+        _Y + "coffeePress", _K + "coffee-maker", _Y + "breadBox", _S + "wine_bottle",
+        _K + "red-wine-bottle-01", _Y + "utensilsPot", _S + "mini_stereo", _B + "speaker2",
+        _S + "dvd", _S + "playstation4", _Y + "mp3Station", _S + "glasses", _S + "candle",
+        _S + "pottery", _B + "tetrapak", _Y + "wirelessOfficePhone3",
+        _S + "inkjet_and_scanner_printer", _Y + "boiler",
+    )),
+)  # fmt: skip
 _ROTATION_IGNORED = frozenset(p.key for p in _ALLOW if p.ignore_rotation)
 _N_CUSHIONS = 10
 _N_COUNTERS = 5
@@ -393,10 +516,10 @@ def _catalog(furniture_dir: str) -> tuple[FurnitureModel, ...]:
     """The allow-list resolved against the libraries, plus procedural variants, with pools."""
     entries = _entries(furniture_dir)
     models: list[FurnitureModel] = []
-    missing = [p.key for p in _ALLOW if p.key not in entries]
+    missing = [p.key for p in _ALLOW + _ALLOW_MORE if p.key not in entries]
     if missing:
         log.warning("furniture allow-list entries not in %s: %s", furniture_dir, missing)
-    for pick in _ALLOW:
+    for pick in _ALLOW + _ALLOW_MORE:
         e = entries.get(pick.key)
         if e is None:
             continue
@@ -416,6 +539,7 @@ def _catalog(furniture_dir: str) -> tuple[FurnitureModel, ...]:
                 creator=e.creator,
                 license=e.license,
                 pool="",
+                mount=pick.mount or _MOUNTS.get(pick.category, Mount.FLOOR),
             )
         )
     models += _procedural_models()
@@ -439,8 +563,8 @@ def catalog(furniture_dir: str | Path = DEFAULT_FURNITURE_DIR) -> list[Furniture
 def models_for(
     category: str, pool: str, furniture_dir: str | Path = DEFAULT_FURNITURE_DIR
 ) -> list[FurnitureModel]:
-    """The models of one class in one pool, in catalog order."""
-    if category not in CATEGORIES:
+    """The models of one class (or ``CLUTTER``) in one pool, in catalog order."""
+    if category not in CATEGORIES and category != CLUTTER:
         raise KeyError(f"unknown category {category!r}; known: {', '.join(CATEGORIES)}")
     if pool not in POOLS:
         raise KeyError(f"unknown pool {pool!r}; known: {', '.join(POOLS)}")
@@ -503,7 +627,7 @@ def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out, ok
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=160)  # the models of a few houses with every category
 def _load_parts(
     zip_path: str, obj_path: str, rotation: tuple[float, ...] | None, size_m: tuple[float, ...]
 ) -> tuple[_PartArrays, ...]:
@@ -754,13 +878,22 @@ def _procedural_mesh(key: str) -> Mesh:
     if kind == "counter":
         length = _COUNTER_LENGTHS_M[int(index) % len(_COUNTER_LENGTHS_M)]
         return make_counter(length, rng)
+    from sim.standins import MAKERS
+
+    if kind in MAKERS:
+        return MAKERS[kind](rng)
     raise KeyError(f"unknown procedural furniture {key!r}")
 
 
 def _procedural_models() -> list[FurnitureModel]:
-    """The seeded cushion and counter variants, sized from their meshes (pool set later)."""
+    """The seeded cushion and counter variants, then the stand-ins of ``sim.standins``, sized
+    from their meshes (pool set later)."""
+    from sim.standins import KINDS
+
+    kinds = [("cushion", "cushion", _N_CUSHIONS), ("counter", "counter", _N_COUNTERS), *KINDS]
+    wall_kinds = {"mirror": Mount.WALL, "picture": Mount.WALL, "wallclock": Mount.WALL}
     out = []
-    for kind, count in (("cushion", _N_CUSHIONS), ("counter", _N_COUNTERS)):
+    for kind, category, count in kinds:
         for i in range(count):
             key = f"{PROCEDURAL}#{kind}-{i:02d}"
             lo, hi = _procedural_mesh(key).bounds()
@@ -769,16 +902,17 @@ def _procedural_models() -> list[FurnitureModel]:
                 FurnitureModel(
                     key=key,
                     name=f"Procedural {kind}",
-                    category=kind,
+                    category=category,
                     width_m=float(size[0]),
                     depth_m=float(size[1]),
                     height_m=float(size[2]),
                     elevation_m=0.0,
-                    against_wall=kind in _AGAINST_WALL,
+                    against_wall=category in _AGAINST_WALL,
                     library=PROCEDURAL,
                     creator="emqa",
                     license="MIT",
                     pool="",
+                    mount=wall_kinds.get(kind) or _MOUNTS.get(category, Mount.FLOOR),
                 )
             )
     return out

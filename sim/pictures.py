@@ -11,7 +11,7 @@ import numpy as np
 from sim.groundtruth import semantic_from_instances
 from sim.house import House
 from sim.render import Renderer
-from sim.world import generate_world
+from sim.world import WorldConfig, generate_world
 from storage.conventions import CATEGORIES, MapGeometry, category_id, map_to_image
 
 __all__ = ["PALETTE", "colour_instances", "colour_semantic", "make_pictures"]
@@ -32,9 +32,14 @@ PALETTE = np.array(
         [27, 158, 119],
         [102, 102, 204],
         [102, 194, 165],
+        # the 18 categories after the paper's 12
+        *([255, 215, 0], [0, 0, 139], [176, 224, 230], [188, 143, 143], [0, 206, 209],
+          [245, 245, 220], [70, 130, 180], [0, 128, 128], [25, 25, 25], [192, 192, 255],
+          [255, 99, 71], [128, 0, 0], [210, 105, 30], [0, 255, 127], [160, 82, 45],
+          [135, 206, 250], [85, 107, 47], [255, 0, 255]),
     ],
     np.uint8,
-)
+)  # fmt: skip
 
 
 def colour_semantic(sem: np.ndarray) -> np.ndarray:
@@ -57,9 +62,10 @@ def colour_depth(depth_m: np.ndarray, max_m: float = 8.0) -> np.ndarray:
     return rgb
 
 
-def _legend(height: int) -> np.ndarray:
-    img = np.full((height, 150, 3), 255, np.uint8)
-    for i, name in enumerate(("void", *CATEGORIES)):
+def _legend(height: int, num_classes: int = 13) -> np.ndarray:
+    """The colours of void and the first ``num_classes - 1`` categories."""
+    img = np.full((max(height, 8 + 20 * num_classes), 150, 3), 255, np.uint8)
+    for i, name in enumerate(("void", *CATEGORIES[: num_classes - 1])):
         y = 8 + i * 20
         cv2.rectangle(img, (6, y), (22, y + 14), PALETTE[i].tolist(), -1)
         cv2.putText(img, name, (28, y + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
@@ -91,10 +97,13 @@ def draw_walls(img: np.ndarray, geom: MapGeometry, house: House) -> None:
         cv2.line(img, px(*a), px(*b), tuple(int(v) for v in PALETTE[0]), 4)
 
 
-def make_pictures(seed: int, out_dir: Path, split: str = "train", frames: int = 4) -> list[Path]:
+def make_pictures(
+    seed: int, out_dir: Path, split: str = "train", frames: int = 4,
+    config: WorldConfig | None = None,
+) -> list[Path]:  # fmt: skip
     """Write ``frames`` frames (RGB | depth | instances) and the top-down map with the tour."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    world = generate_world(seed, split)
+    world = generate_world(seed, split, config)
     intr = world.config.intrinsics
     written: list[Path] = []
     with Renderer(intr) as r:
@@ -117,7 +126,10 @@ def make_pictures(seed: int, out_dir: Path, split: str = "train", frames: int = 
     draw_walls(img, world.geom, world.house)
     xy = np.array([[p.x, p.y] for p in world.poses2d])
     draw_path(img, world.geom, xy)
-    img = np.concatenate([img, _legend(img.shape[0])], axis=1) if img.shape[0] >= 270 else img
+    if img.shape[0] >= 270:
+        legend = _legend(img.shape[0], len(world.config.categories.categories) + 1)
+        pad = np.full((legend.shape[0] - img.shape[0], img.shape[1], 3), 255, np.uint8)
+        img = np.concatenate([np.concatenate([img, pad]), legend], axis=1)
     path = out_dir / f"topdown_seed{seed}.png"
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     written.append(path)

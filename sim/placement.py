@@ -47,6 +47,7 @@ class Placement:
     yaw: float
     size: tuple[float, float, float]
     mesh: Mesh
+    blocks: bool = True  # stands in the agent's way (rugs, wall pieces, door leaves do not)
 
     @property
     def footprint(self) -> Rect:
@@ -348,12 +349,14 @@ def _place_one(
     furniture: object,
     instance_id: int,
     variety: float = 0.0,
+    models: list | None = None,
 ) -> Placement | None:
     """Try random models (variants, with ``variety``) and poses until one fits; None when the
-    room has no place for it."""
+    room has no place for it. ``models``: the ones to try (default: the category's pool)."""
     if category == "counter":
         return _place_counter(space, room, rng, furniture, instance_id)
-    models = furniture.models_for(category, pool)  # type: ignore[attr-defined]
+    if models is None:
+        models = furniture.models_for(category, pool)  # type: ignore[attr-defined]
     if not models:
         return None
     for _ in range(_MAX_TRIES):
@@ -483,7 +486,9 @@ def _chairs_around(
 
 
 def to_scene_objects(placements: list[Placement]) -> list[SceneObject]:
-    return [
-        SceneObject(p.mesh, p.transform, p.instance_id, category_id(p.category), True, p.key)
-        for p in placements
-    ]
+    """Scene objects of placements; instance 0 (clutter, ``sim.extras``) is void."""
+    out = []
+    for p in placements:
+        cls = category_id(p.category) if p.instance_id else 0
+        out.append(SceneObject(p.mesh, p.transform, p.instance_id, cls, True, p.key))
+    return out

@@ -3,7 +3,9 @@
 - An instance is *seen* at a step when that step's observed cells cover more than 10% of its
   top-down footprint.
 - Spatial questions "where did you see the <X>?" for each category with 1 to 5 seen instances; the
-  answer is every seen instance of the category.
+  answer is every seen instance of the category. The categories are the 30 of
+  ``storage.conventions.CATEGORIES`` (a world of the paper's 12 gives questions about those
+  only), named in the text with spaces ("washing machine").
 - "where did you first see the <X>?" / "... last see ..." for each category with at least 2 seen
   instances; the answer is the instance with the earliest first (latest last) seen step. Instances
   tied on that step are all answers.
@@ -66,10 +68,11 @@ def intervals(steps: np.ndarray) -> list[list[int]]:
 def _question(
     kind: str, category: str, answers: list[int], seen: dict[int, np.ndarray], candidates: list[int]
 ) -> dict:
+    name = category.replace("_", " ")  # washing_machine: "washing machine"
     text = {
-        "spatial": f"where did you see the {category}?",
-        "first": f"where did you first see the {category}?",
-        "last": f"where did you last see the {category}?",
+        "spatial": f"where did you see the {name}?",
+        "first": f"where did you first see the {name}?",
+        "last": f"where did you last see the {name}?",
     }[kind]
     return {
         "type": kind,

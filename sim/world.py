@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sim import furniture, textures
+from sim.extras import furnish_extras
 from sim.groundtruth import observed_cells, semantic_from_instances
 from sim.house import House, HouseConfig, build_structure, generate_house
 from sim.mesh import SceneObject
@@ -24,7 +25,7 @@ from sim.questions import generate_questions, seen_steps
 from sim.render import Lighting, Renderer
 from sim.sensor import SensorConfig, SensorState
 from sim.tour import Pose2D, TourConfig, camera_poses, plan_tour
-from storage.conventions import CELL_M, Intrinsics, MapGeometry, category_id
+from storage.conventions import CELL_M, CategorySet, Intrinsics, MapGeometry, category_id
 
 __all__ = ["World", "WorldConfig", "generate_world", "write_tour"]
 
@@ -48,6 +49,14 @@ class WorldConfig:
     # the frames as a sensor records them (sim.sensor; off: the renderer's frames); ground
     # truth (observed cells, questions, instance frames) stays the renderer's
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    # the categories the world places and labels (PAPER: the paper's 12, the shipped weights'
+    # world; ALL: the 30 of storage.conventions) and clutter (small void things on tables,
+    # desks and counters, things on walls); both placed by sim.extras, both off by default
+    categories: CategorySet = CategorySet.PAPER
+    clutter: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "categories", CategorySet(self.categories))  # "all" -> ALL
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -68,6 +77,7 @@ class World:
     poses2d: list[Pose2D]
     c2w: list[np.ndarray]
     geom: MapGeometry
+    clutter: list[Placement] = field(default_factory=list)  # void: instance 0 (sim.extras)
 
     @property
     def instance_categories(self) -> dict[int, str]:
@@ -82,10 +92,16 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
     house = generate_house(seed, cfg.house)
     rng = np.random.default_rng([seed, SPLITS.index(split), 0xF0])
     placements = furnish(house, rng, split, furniture, cfg.model_variety)
-    objects = build_structure(house, rng, textures) + to_scene_objects(placements)
+    clutter: list[Placement] = []
+    if cfg.categories is not CategorySet.PAPER or cfg.clutter:  # a generator of their own
+        xrng = np.random.default_rng([seed, SPLITS.index(split), 0xE7])
+        more, clutter = furnish_extras(house, placements, xrng, split, furniture,
+                                       cfg.categories, cfg.clutter, cfg.model_variety)  # fmt: skip
+        placements = placements + more
+    objects = build_structure(house, rng, textures) + to_scene_objects(placements + clutter)
     ceiling = cfg.house.wall_height_m
     lighting = Lighting.random(rng, [r.rect.centre for r in house.rooms], ceiling)
-    poses2d, _ = plan_tour(house, placements, rng, cfg.tour)
+    poses2d, _ = plan_tour(house, [p for p in placements if p.blocks], rng, cfg.tour)
     jitter_rng = np.random.default_rng([seed, 0x7177])
     c2w = camera_poses(poses2d, cfg.tour, jitter_rng, np.random.default_rng([seed, 0xCA3E7A]))
     m = 0.1
@@ -97,7 +113,8 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
         house.depth + m,
         cell,
     )
-    return World(seed, split, cfg, house, placements, objects, lighting, poses2d, c2w, geom)
+    return World(seed, split, cfg, house, placements, objects, lighting, poses2d, c2w, geom,
+                 clutter)  # fmt: skip
 
 
 def write_tour(
@@ -134,6 +151,8 @@ def write_tour(
                 "rooms": str(len(world.house.rooms)),
                 "area_m2": f"{world.house.area_m2:.2f}",
                 **({"model_variety": str(cfg.model_variety)} if cfg.model_variety else {}),
+                **({"categories": cfg.categories.value} if cfg.categories != "paper" else {}),
+                **({"clutter": "true"} if cfg.clutter else {}),
                 **({"sensor": ",".join(cfg.sensor.enabled)} if cfg.sensor.enabled else {}),
                 **({"camera": repr(cfg.tour.camera)} if not cfg.tour.camera.fixed else {}),
             },

@@ -18,13 +18,18 @@ Frames and units
   cell (row, col) covers x in [origin_x + col*cell_m, origin_x + (col+1)*cell_m) and y likewise with
   row. An image of the map drawn with row 0 at the top therefore shows the world mirrored in y;
   ``map_to_image`` flips it for display (north up).
-- **Classes**: 0 = void, then the 12 categories of the paper in ``CATEGORIES`` order (ids 1..12).
+- **Classes**: 0 = void, then ``CATEGORIES`` in order: ids 1..12 are the paper's 12 categories
+  (``PAPER_CATEGORIES``: desks are tables, armchairs and stools chairs, bookcases shelving,
+  wardrobes cabinets), ids 13..30 the 18 added after it (lamp ... clock). A model or a map of
+  ``num_classes`` classes knows the first ``num_classes - 1`` categories (``categories_for``):
+  the shipped weights know the paper's 12 (``PAPER_NUM_CLASSES`` = 13).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -32,19 +37,24 @@ __all__ = [
     "CATEGORIES",
     "CELL_M",
     "NUM_CLASSES",
+    "PAPER_CATEGORIES",
+    "PAPER_NUM_CLASSES",
     "ROOMS",
     "ROOM_SYNONYMS",
     "SYNONYMS",
     "VOID",
+    "CategorySet",
     "Intrinsics",
     "MapGeometry",
     "backproject",
+    "categories_for",
     "category_id",
     "map_to_image",
 ]
 
 VOID = 0
 CATEGORIES: tuple[str, ...] = (
+    # the paper's 12 (ids 1..12)
     "shelving",
     "drawers",
     "bed",
@@ -57,17 +67,58 @@ CATEGORIES: tuple[str, ...] = (
     "plant",
     "counter",
     "sink",
+    # the 18 added after it (ids 13..30)
+    "lamp",
+    "tv",
+    "fridge",
+    "oven",
+    "washing_machine",
+    "toilet",
+    "bathtub",
+    "shower",
+    "piano",
+    "mirror",
+    "picture",
+    "rug",
+    "radiator",
+    "computer",
+    "door",
+    "window",
+    "bin",
+    "clock",
 )
-NUM_CLASSES = len(CATEGORIES) + 1  # void + 12
+PAPER_CATEGORIES: tuple[str, ...] = CATEGORIES[:12]
+NUM_CLASSES = len(CATEGORIES) + 1  # void + 30
+PAPER_NUM_CLASSES = len(PAPER_CATEGORIES) + 1  # void + 12: the shipped weights' classes
 CELL_M = 0.02
 
 
+class CategorySet(StrEnum):
+    """Which categories a synthetic world places and labels (``sim.world.WorldConfig``)."""
+
+    PAPER = "paper"  # the paper's 12: the default world, the one the shipped weights know
+    ALL = "all"  # all 30
+
+    @property
+    def categories(self) -> tuple[str, ...]:
+        return PAPER_CATEGORIES if self is CategorySet.PAPER else CATEGORIES
+
+
 def category_id(name: str) -> int:
-    """Class id (1..12) of a category name; raises KeyError for an unknown one."""
+    """Class id (1..30) of a category name; raises KeyError for an unknown one."""
     try:
         return CATEGORIES.index(name) + 1
     except ValueError:
         raise KeyError(f"unknown category {name!r}; known: {', '.join(CATEGORIES)}") from None
+
+
+def categories_for(num_classes: int) -> tuple[str, ...]:
+    """The categories a model or map of ``num_classes`` classes (void included) knows: the first
+    ``num_classes - 1`` of ``CATEGORIES``; raises ValueError outside 2..NUM_CLASSES."""
+    if not 2 <= num_classes <= NUM_CLASSES:
+        raise ValueError(f"num_classes must be in 2..{NUM_CLASSES} (void + categories), "
+                         f"got {num_classes}")  # fmt: skip
+    return CATEGORIES[: num_classes - 1]
 
 
 # -- words for the categories and the rooms (`models.phrasing` reads them) ---------------------

@@ -55,12 +55,13 @@ def _winding_agrees(part: F.MeshPart) -> float:
 
 @needs_furniture
 def test_catalog_has_three_models_per_category():
-    """test that every category has at least 3 models and every key is unique."""
+    """test that every category (the 30 and the clutter) has at least 3 models and every key
+    is unique."""
     models = F.catalog()
     assert len({m.key for m in models}) == len(models)
-    for cat in CATEGORIES:
+    for cat in (*CATEGORIES, F.CLUTTER):
         assert sum(m.category == cat for m in models) >= 3, cat
-    assert all(m.category in CATEGORIES for m in models)
+    assert all(m.category in CATEGORIES or m.category == F.CLUTTER for m in models)
     assert all(m.width_m > 0 and m.depth_m > 0 and m.height_m > 0 for m in models)
 
 
@@ -69,7 +70,7 @@ def test_pools_are_disjoint_and_cover_the_catalog():
     """test that models_for splits every category into disjoint, non-empty train/val/test pools."""
     models = F.catalog()
     seen: set[str] = set()
-    for cat in CATEGORIES:
+    for cat in (*CATEGORIES, F.CLUTTER):
         for pool in F.POOLS:
             keys = {m.key for m in F.models_for(cat, pool)}
             assert keys, (cat, pool)
@@ -136,7 +137,7 @@ def test_missing_package_is_a_clear_error(tmp_path):
 def test_models_for_rejects_unknown_names():
     """test that models_for raises KeyError for an unknown category or pool."""
     with pytest.raises(KeyError):
-        F.models_for("piano", "train")
+        F.models_for("harpsichord", "train")
     with pytest.raises(KeyError):
         F.models_for("chair", "holdout")
 
@@ -343,9 +344,26 @@ def test_make_counter_rejects_tiny_sizes():
 @needs_furniture
 def test_procedural_variants_are_seeded():
     """test that procedural catalog entries load the same mesh each time, sized as listed."""
-    for key in ("procedural#cushion-03", "procedural#counter-01"):
+    keys = [m.key for m in F.catalog() if m.library == F.PROCEDURAL]
+    assert {k.split("#")[1].rsplit("-", 1)[0] for k in keys} >= {"cushion", "counter", "shower",
+            "bathtub", "piano", "mirror", "picture", "wallclock", "door", "window"}  # fmt: skip
+    for key in keys:
         m = _by_key(key)
         a, b = F.load_mesh(m), F.load_mesh(m)
         np.testing.assert_array_equal(a.parts[0].positions, b.parts[0].positions)
         lo, hi = a.bounds()
         np.testing.assert_allclose(hi - lo, [m.width_m, m.depth_m, m.height_m], rtol=1e-6)
+
+
+@needs_furniture
+def test_wall_pieces_are_thin_with_their_back_on_the_wall():
+    """test that mirrors, pictures, wall clocks, flat TVs and windows are at most 12 cm deep,
+    and that their procedural meshes reach the wall side (+y) of their box."""
+    wall = [m for m in F.catalog() if m.mount in (F.Mount.WALL, F.Mount.WINDOW)]
+    assert {m.category for m in wall} == {"mirror", "picture", "clock", "tv", "window"}
+    for m in wall:
+        assert m.depth_m <= 0.125, m.key
+        if m.library == F.PROCEDURAL:
+            lo, hi = F.load_mesh(m).bounds()
+            assert hi[1] >= m.depth_m / 2 - 0.01 and lo[2] == 0.0, m.key
+
