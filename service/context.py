@@ -16,6 +16,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from models.device import describe_device, resolve_device
 from models.memory import SceneMemory
 from models.pipeline import OutputSpace
 from models.question import QuestionType, parse_question
@@ -60,8 +61,13 @@ class ServiceContext:
     def __init__(self, settings: Settings) -> None:
         tune_allocator()  # also where the app is served without `emqa serve`
         self.settings = settings
+        device = resolve_device(settings.device)  # DeviceUnavailable before any file is opened
         self.store = TourStore(settings.data_dir)
         self.engine = MemoryEngine.from_settings(settings)
+        self.engine.pipeline.to(device)
+        self.engine.pipeline.cuda_precision = settings.cuda_precision
+        info = describe_device(device)  # what /health says of it
+        self.device, self.gpu = str(info["device"]), info.get("gpu")
         self.memories = MemoryManager(
             self.store, self.engine, cache_bytes=settings.memory_cache_bytes,
             workers=settings.ingest_workers, batch_frames=settings.ingest_batch_frames,
@@ -264,7 +270,7 @@ class ServiceContext:
             xyz = self.store.camera_path(tour_id)[: snap.frames]
             cells = np.stack([(xyz[:, 1] - g.origin_y) / g.cell_m - 0.5,
                               (xyz[:, 0] - g.origin_x) / g.cell_m - 0.5], 1)  # fmt: skip
-        return semantic_map_png(classes, snap.state.observed_map().numpy(), cells, legend)
+        return semantic_map_png(classes, snap.state.observed_map().cpu().numpy(), cells, legend)
 
     def frame_jpeg(self, tour_id: str, index: int) -> bytes:
         """The colour image of one stored frame."""
@@ -301,7 +307,7 @@ class ServiceContext:
         stamps = self.store.frame_stamps(tour_id, list(range(snap.frames)))
         products = TourProducts(
             geom=g, classes=self.engine.semantic_map(state),
-            observed=state.observed_map().numpy(),
+            observed=state.observed_map().cpu().numpy(),
             path_stamps_ns=[stamps[i] for i in sorted(stamps)],
             path_xyz=self.store.camera_path(tour_id)[: snap.frames], answers=answers,
         )  # fmt: skip

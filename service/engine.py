@@ -131,9 +131,9 @@ class MemoryEngine:
     def semantic_map(self, state: SceneMemory) -> np.ndarray:
         """(rows, cols) uint8 predicted class ids, 0 (void) where never observed."""
         mm = self.pipeline.memory_model
-        logits = mm.decode(mm.decoder_input(state))[0]  # (13, rows, cols)
-        classes = logits.argmax(0).to(torch.uint8)
-        return (classes * state.observed_map()).numpy()
+        logits = mm.decode(mm.decoder_input(state).to(self.pipeline.device))[0]  # (K, rows, cols)
+        classes = logits.argmax(0).to(torch.uint8).cpu()
+        return (classes * state.observed_map().cpu()).numpy()
 
     def egocentric(self, mask: np.ndarray, frame: TourFrame, geom: MapGeometry) -> np.ndarray:
         """(H, W) bool: the pixels of ``frame`` whose cell is in ``mask (rows, cols)``."""

@@ -5,6 +5,10 @@ One tour ingests on one worker at a time (its parts in order); different tours i
 parallel on ``ingest_workers`` threads. A question never waits for an ingest: it reads the last
 published snapshot. The workers run at a lower CPU priority (``nice``, Linux): a question is
 someone waiting, an ingest is background work that catches up when questions leave the CPU.
+
+A part ingests into a copy of the memory on the models' device (a GPU's, where they run
+there); what is published and saved is its CPU copy, which the questions' masks, time bins and
+the files read.
 """
 
 from __future__ import annotations
@@ -140,9 +144,11 @@ class MemoryManager:
             for p in self.store.parts(tour_id)[snap.parts :]:
                 part = p.part
                 t0 = time.perf_counter()
-                state = self.engine.clone(snap.state)
-                n = self.engine.ingest(state, self.store.iter_part_frames(tour_id, p.part),
+                pipe = self.engine.pipeline
+                work = pipe.memory_on(snap.state, copy=True)  # on the models' device
+                n = self.engine.ingest(work, self.store.iter_part_frames(tour_id, p.part),
                                        self.batch_frames)  # fmt: skip
+                state = pipe.memory_on(work, "cpu")
                 snap = Snapshot(state, p.part, snap.frames + n)
                 with self._load_lock(tour_id):  # a reader never sees a half-switched pair
                     self.memories.save(
@@ -190,7 +196,7 @@ class MemoryManager:
                 snap = Snapshot(value, info.parts, info.frames)
                 self.cache.put(tour_id, snap, self.engine.nbytes(value))
                 return snap
-            snap = Snapshot(self.engine.new_state(), 0, 0)
+            snap = Snapshot(self.engine.pipeline.memory_on(self.engine.new_state(), "cpu"), 0, 0)
             if rec.parts and rec.parts_in_memory:  # a memory was saved but is unusable
                 log.warning("tour %s: %s; rebuilding the memory from its %d parts", tour_id,
                             info, rec.parts)  # fmt: skip

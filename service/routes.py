@@ -142,7 +142,8 @@ _CREATE_BODY = {
 
 @open_router.get("/health", response_model=Health, summary="liveness")
 def health(ctx: Ctx, request: Request) -> Health:
-    return Health(status="ok", version=request.app.version, model=ctx.engine.version)
+    return Health(status="ok", version=request.app.version, model=ctx.engine.version,
+                  device=ctx.device, gpu=None if ctx.gpu is None else str(ctx.gpu))  # fmt: skip
 
 
 @router.post(

@@ -263,3 +263,5 @@ class Health(_Strict):
     status: str
     version: str
     model: str
+    device: str = "cpu"  # where the models run: cpu or cuda:N (`--device`)
+    gpu: str | None = None  # the GPU's name on CUDA

@@ -5,7 +5,10 @@ from __future__ import annotations
 from enum import StrEnum
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from models.device import check_device_spec
+from models.pipeline import CudaPrecision
 
 __all__ = ["DEFAULT_WEIGHTS_DIR", "ModelPreset", "Settings"]
 
@@ -56,3 +59,12 @@ class Settings(BaseModel):
     max_image_pixels: int = Field(default=1920 * 1080, ge=1)
     verify_parts_on_start: bool = True  # SHA-256 of every stored part at start (~1 GB/s)
     header_timeout_s: float = Field(default=10.0, gt=0)  # request line + headers (slowloris)
+    # where the models run: auto | cpu | cuda | cuda:N (`models.device`); `emqa serve
+    # --device` defaults to auto, a Settings built in code to the CPU (tests, tools)
+    device: str = "cpu"
+    cuda_precision: CudaPrecision = CudaPrecision.BF16  # the fast path's autocast on CUDA
+
+    @field_validator("device")
+    @classmethod
+    def _device_form(cls, v: str) -> str:
+        return check_device_spec(v)
