@@ -12,8 +12,10 @@ built so that GL's bottom-up read-back order yields image rows top-down without 
 
 Shading: Lambert with ambient, a sun and point lights (1 / (1 + k d^2) falloff), two-sided
 (|N.L|, no back-face culling, because meshes come with inconsistent normals and windings), no
-shadows. Albedo is the texture where a material has one (``Material.color`` is then ignored), else
-``Material.color``; both are read as sRGB, lit in linear space and written back as sRGB.
+shadows; optionally (``LightConfig``) screen-space ambient occlusion darkens creases, corners
+and the floor under furniture, and extra lamps stand in the rooms. Albedo is the texture where
+a material has one (``Material.color`` is then ignored), else ``Material.color``; both are read
+as sRGB, lit in linear space and written back as sRGB.
 """
 
 from __future__ import annotations
@@ -30,7 +32,16 @@ import numpy as np
 from sim.mesh import MeshPart, SceneObject
 from storage.conventions import Intrinsics, MapGeometry
 
-__all__ = ["EGLUnavailable", "Frame", "Lighting", "PointLight", "RenderError", "Renderer"]
+__all__ = [
+    "EGLUnavailable",
+    "Frame",
+    "LightConfig",
+    "Lighting",
+    "PointLight",
+    "RenderError",
+    "Renderer",
+    "ambient_occlusion",
+]
 
 log = logging.getLogger(__name__)
 
@@ -184,6 +195,78 @@ class Lighting:
             points.append(PointLight(pos, _tup(jitter), inten))
         return cls(_tup(ambient), _tup(sun), _tup(sun_color), tuple(points))
 
+    def with_lamps(
+        self, rng: np.random.Generator, rooms: list[tuple[float, float, float, float]], n: int
+    ) -> Lighting:
+        """These lights plus ``n`` warm lamps per room (x0, y0, x1, y1 metres) at 0.5-1.7 m,
+        anywhere 0.3 m inside its walls, drawn from ``rng``; at most MAX_POINT_LIGHTS in all."""
+        lamps = []
+        for x0, y0, x1, y1 in rooms:
+            for _ in range(n):
+                pos = (
+                    float(rng.uniform(x0 + 0.3, max(x0 + 0.3, x1 - 0.3))),
+                    float(rng.uniform(y0 + 0.3, max(y0 + 0.3, y1 - 0.3))),
+                    float(rng.uniform(0.5, 1.7)),
+                )
+                colour = _tup(np.array([1.0, 0.78, 0.55]) + rng.uniform(-0.05, 0.05, 3))
+                lamps.append(PointLight(pos, colour, float(rng.uniform(0.2, 0.5)), 1.5))
+        points = (self.points + tuple(lamps))[:MAX_POINT_LIGHTS]
+        return Lighting(self.ambient, self.sun_direction, self.sun_color, points)
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    """Light beyond ``Lighting.random``: ``lamps_per_room`` extra lamps (sim.world), and
+    ``ambient_occlusion`` the strength (0 = off, 1 = fully occluded creases black) of the
+    screen-space ambient occlusion within ``ao_radius_m``."""
+
+    lamps_per_room: int = 0
+    ambient_occlusion: float = 0.0
+    ao_radius_m: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.lamps_per_room < 0 or not 0.0 <= self.ambient_occlusion <= 1.0:
+            raise ValueError(
+                f"need lamps_per_room >= 0 and 0 <= ambient_occlusion <= 1, got "
+                f"{self.lamps_per_room}, {self.ambient_occlusion}"
+            )
+        if self.ao_radius_m <= 0:
+            raise ValueError(f"ao_radius_m must be > 0, got {self.ao_radius_m}")
+
+
+def ambient_occlusion(depth_m: np.ndarray, intr: Intrinsics, radius_m: float) -> np.ndarray:
+    """(H, W) float32 occlusion in [0, 1] of each pixel's surface by the surfaces within
+    ``radius_m`` in front of it (screen-space, 16 samples at half resolution; 0 = open).
+
+    For each sample around a pixel (8 directions at 0.5 and 1 radius, the radius projected at
+    the pixel's depth), occlusion is the cosine between the surface normal and the direction
+    to the sampled point, less 0.1, fading to nothing at twice the radius."""
+    h, w = depth_m.shape
+    d = depth_m[::2, ::2].astype(np.float32)  # (h2, w2) half resolution
+    h2, w2 = d.shape
+    vs, us = np.mgrid[0:h2, 0:w2].astype(np.float32)
+    fx, fy = intr.fx / 2, intr.fy / 2
+    cx, cy = (intr.cx - 0.5) / 2, (intr.cy - 0.5) / 2
+    pts = np.stack([(us - cx) / fx * d, (vs - cy) / fy * d, d], -1)  # (h2, w2, 3) optical
+    n = np.cross(np.gradient(pts, axis=1), np.gradient(pts, axis=0))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-9
+    n *= -np.sign((n * pts).sum(-1, keepdims=True) + 1e-12)  # toward the camera
+    r_px = np.clip(radius_m * fx / np.maximum(d, 1e-3), 1.0, 16.0)
+    occ = np.zeros((h2, w2), np.float32)
+    for k in range(8):
+        a = (k + 0.5) * math.pi / 4
+        for s in (0.5, 1.0):
+            mu = us + np.float32(s * math.cos(a)) * r_px
+            mv = vs + np.float32(s * math.sin(a)) * r_px
+            q = cv2.remap(pts, mu, mv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+            v = q - pts
+            dist = np.linalg.norm(v, axis=-1) + 1e-6
+            cos = (v * n).sum(-1) / dist
+            fade = np.clip(2.0 - dist / radius_m, 0.0, 1.0)
+            occ += np.where(q[..., 2] > 0, np.maximum(cos - 0.1, 0.0) * fade, 0.0)
+    occ = np.where(d > 0, occ / 16.0, 0.0).astype(np.float32)
+    return cv2.resize(occ, (w, h), interpolation=cv2.INTER_LINEAR)
+
 
 def _tup(a: np.ndarray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
@@ -293,6 +376,7 @@ class Renderer:
         far_m: float = 30.0,
         max_texture: int = 512,
         topdown_tile: int = TOPDOWN_TILE,
+        light: LightConfig | None = None,
     ) -> None:
         if not 0 < near_m < far_m:
             raise ValueError(f"need 0 < near_m < far_m, got {near_m}, {far_m}")
@@ -300,6 +384,7 @@ class Renderer:
         self.near_m, self.far_m = near_m, far_m
         self.max_texture = max_texture
         self.topdown_tile = topdown_tile
+        self.light = light or LightConfig()
         self._ctx = _create_context()
         ctx = self._ctx
         self._max_fb = min(
@@ -492,7 +577,12 @@ class Renderer:
         zid = np.frombuffer(self._fbo.read(components=2, attachment=1, dtype="f4"), np.float32)
         rgb = rgb.reshape(h, w, 3).copy()  # GL row 0 is image row 0 (see projection_matrix)
         zid = zid.reshape(h, w, 2)
-        return Frame(rgb, zid[:, :, 0].copy(), zid[:, :, 1].astype(np.uint16))
+        depth = zid[:, :, 0].copy()
+        if self.light.ambient_occlusion > 0:
+            occ = ambient_occlusion(depth, self.intr, self.light.ao_radius_m)
+            shade = (1.0 - self.light.ambient_occlusion * np.clip(occ, 0.0, 1.0)) ** (1 / 2.2)
+            rgb = np.clip(rgb * shade[..., None] + 0.5, 0, 255).astype(np.uint8)  # sRGB
+        return Frame(rgb, depth, zid[:, :, 1].astype(np.uint16))
 
     def render_topdown(self, geom: MapGeometry, z_max_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Orthographic map from above of the ``top_down`` objects, cut away above ``z_max_m``.

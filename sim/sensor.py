@@ -157,7 +157,7 @@ def _blobs(shape: tuple[int, int], rng: np.random.Generator, cell_px: int) -> np
     low = rng.standard_normal((h // cell_px + 2, w // cell_px + 2), dtype=np.float32)
     up = cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC)
     fine = rng.standard_normal(shape, dtype=np.float32)
-    z = 0.8 * up / max(float(up.std()), 1e-6) + 0.6 * fine  # unit variance
+    z = 0.95 * up / max(float(up.std()), 1e-6) + 0.3 * fine  # about unit variance
     return 1.0 / (1.0 + np.exp(-1.702 * z))  # the normal CDF to within 0.01
 
 
@@ -185,7 +185,7 @@ def edge_holes(
     dist = cv2.distanceTransform((~far).astype(np.uint8), cv2.DIST_L2, 3)
     k = 2 * int(math.ceil(width)) + 1
     near = cv2.erode(np.where(valid, d, 1e6).astype(np.float32), np.ones((k, k), np.uint8))
-    reach = width * (0.3 + 1.2 * _blobs(d.shape, rng, 4))  # ragged: 0.3 to 1.5 widths
+    reach = width * 1.5 * _blobs(d.shape, rng, 4)  # ragged: 0 to 1.5 widths, some kept
     return valid & (dist < reach) & (d > near * (1 + cfg.edge_jump))
 
 
@@ -230,7 +230,8 @@ def missing_returns(
     c0 = math.cos(math.radians(cfg.grazing_deg))
     p_graze = np.clip((c0 - cos) / c0, 0.0, 1.0)
     p = 1.0 - (1.0 - p_dark) * (1.0 - np.clip(p_far, 0, 1)) * (1.0 - p_graze)
-    return (d > 0) & (_blobs(d.shape, rng, 6) < p)
+    cell = max(2, round(12 * intr.fx / cfg.focal_px))  # blobs of about 12 sensor pixels
+    return (d > 0) & (_blobs(d.shape, rng, cell) < p)
 
 
 def depth_frame(

@@ -16,7 +16,7 @@ import enum
 import heapq
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -31,9 +31,11 @@ __all__ = [
     "Pose2D",
     "TourConfig",
     "WalkableGrid",
+    "camera_config",
     "camera_pose",
     "camera_poses",
     "camera_track",
+    "parse_range",
     "plan_tour",
 ]
 
@@ -108,6 +110,29 @@ class CameraConfig:
         if motion is Motion.ROBOT:
             return cls((0.3, 1.0), (0.0, 15.0), (0.0, 0.0))
         return cls()
+
+
+def parse_range(text: str, name: str) -> tuple[float, float]:
+    """``"1.5"`` -> (1.5, 1.5), ``"0.3,1.0"`` -> (0.3, 1.0); ValueError naming ``name``."""
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise ValueError(f"{name} must be a number or LOW,HIGH, got {text!r}")
+    return (parts[0], parts[-1])
+
+
+def camera_config(
+    motion: Motion | str = Motion.LEVEL,
+    height_m: tuple[float, float] | None = None,
+    pitch_deg: tuple[float, float] | None = None,
+    roll_deg: tuple[float, float] | None = None,
+) -> CameraConfig:
+    """The ``motion`` preset with the ranges given replaced (ValueError for impossible ones)."""
+    cam = CameraConfig.preset(motion)
+    given = {"height_m": height_m, "pitch_deg": pitch_deg, "roll_deg": roll_deg}
+    return replace(cam, **{k: v for k, v in given.items() if v is not None})
 
 
 @dataclass(frozen=True)

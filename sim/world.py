@@ -22,7 +22,7 @@ from sim.house import House, HouseConfig, build_structure, generate_house
 from sim.mesh import SceneObject
 from sim.placement import Placement, furnish, to_scene_objects
 from sim.questions import generate_questions, seen_steps
-from sim.render import Lighting, Renderer
+from sim.render import LightConfig, Lighting, Renderer
 from sim.sensor import SensorConfig, SensorState
 from sim.tour import Pose2D, TourConfig, camera_poses, plan_tour
 from storage.conventions import CELL_M, CategorySet, Intrinsics, MapGeometry, category_id
@@ -49,6 +49,8 @@ class WorldConfig:
     # the frames as a sensor records them (sim.sensor; off: the renderer's frames); ground
     # truth (observed cells, questions, instance frames) stays the renderer's
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    # extra lamps and ambient occlusion (sim.render; off: the lighting as it always was)
+    light: LightConfig = field(default_factory=LightConfig)
     # the categories the world places and labels (PAPER: the paper's 12, the shipped weights'
     # world; ALL: the 30 of storage.conventions) and clutter (small void things on tables,
     # desks and counters, things on walls); both placed by sim.extras, both off by default
@@ -101,6 +103,10 @@ def generate_world(seed: int, split: str = "train", config: WorldConfig | None =
     objects = build_structure(house, rng, textures) + to_scene_objects(placements + clutter)
     ceiling = cfg.house.wall_height_m
     lighting = Lighting.random(rng, [r.rect.centre for r in house.rooms], ceiling)
+    if cfg.light.lamps_per_room:
+        rects = [(r.rect.x0, r.rect.y0, r.rect.x1, r.rect.y1) for r in house.rooms]
+        lamp_rng = np.random.default_rng([seed, SPLITS.index(split), 0x1A4])
+        lighting = lighting.with_lamps(lamp_rng, rects, cfg.light.lamps_per_room)
     poses2d, _ = plan_tour(house, [p for p in placements if p.blocks], rng, cfg.tour)
     jitter_rng = np.random.default_rng([seed, 0x7177])
     c2w = camera_poses(poses2d, cfg.tour, jitter_rng, np.random.default_rng([seed, 0xCA3E7A]))
@@ -137,7 +143,7 @@ def write_tour(
     render_s = 0.0
     sensor_rng = np.random.default_rng([seed, SPLITS.index(split), 0x5E4])
     sensor = SensorState(cfg.sensor, intr, sensor_rng)
-    with Renderer(intr) as renderer, TourWriter(out) as writer:
+    with Renderer(intr, light=cfg.light) as renderer, TourWriter(out) as writer:
         renderer.set_scene(world.objects, world.lighting)
         writer.write_metadata(
             "emqa.tour",

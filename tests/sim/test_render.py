@@ -246,3 +246,40 @@ def test_texture_generators_give_rgb_and_tile_size() -> None:
                             wall_texture(rng)):  # fmt: skip
             assert tex.ndim == 3 and tex.shape[2] == 3 and tex.dtype == np.uint8
             assert 0.1 < tile_m < 3.0
+
+
+def test_ambient_occlusion_darkens_the_crease_and_not_the_open_floor() -> None:
+    """test that with ambient occlusion the floor where it meets a wall gets darker while open
+    floor keeps its colour, and that with it off frames are bit-identical to a plain renderer."""
+    from sim.render import LightConfig
+
+    intr = Intrinsics.from_hfov(160, 120, 90.0)
+    objects = [box((-5, -5, -0.1), (5, 5, 0.0), 1), box((2.0, -5, 0.0), (2.2, 5, 2.5), 2)]
+    c2w = look_at((-1.0, 0.0, 1.2), (2.0, 0.0, 0.0))
+    plain = render(objects, intr, c2w)
+    with Renderer(intr, light=LightConfig()) as r:
+        r.set_scene(objects, LIGHT)
+        off = r.render(c2w)
+    assert np.array_equal(off.rgb, plain.rgb) and np.array_equal(off.depth_m, plain.depth_m)
+    with Renderer(intr, light=LightConfig(ambient_occlusion=0.8)) as r:
+        r.set_scene(objects, LIGHT)
+        ao = r.render(c2w)
+    assert np.array_equal(ao.depth_m, plain.depth_m) and np.array_equal(ao.instance, plain.instance)
+    floor = plain.instance == 1
+    rows = np.flatnonzero(floor[:, 80])
+    crease, open_floor = rows.min(), rows.max()  # the floor's far edge meets the wall
+    darker = plain.rgb.astype(int) - ao.rgb.astype(int)
+    assert darker[crease + 1, 80].mean() > 8
+    assert np.abs(darker[open_floor, 80]).max() <= 1
+
+
+def test_lamps_add_warm_lights_inside_the_rooms() -> None:
+    """test that with_lamps adds n lamps per room within its walls at lamp height, keeping the
+    room lights."""
+    rng = np.random.default_rng(0)
+    base = Lighting.random(rng, [(1.0, 1.0), (4.0, 1.0)], 2.5)
+    lit = base.with_lamps(np.random.default_rng(1), [(0, 0, 2, 2), (3, 0, 5, 2)], 2)
+    assert lit.points[:2] == base.points and len(lit.points) == 6
+    for p, (x0, x1) in zip(lit.points[2:], ((0, 2), (0, 2), (3, 5), (3, 5)), strict=True):
+        assert x0 + 0.3 <= p.position[0] <= x1 - 0.3 and 0.5 <= p.position[2] <= 1.7
+        assert p.color[0] > p.color[2]  # warm
