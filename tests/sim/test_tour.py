@@ -14,9 +14,11 @@ from sim.tour import (
     CameraConfig,
     TourConfig,
     WalkableGrid,
+    camera_config,
     camera_pose,
     camera_poses,
     camera_track,
+    parse_range,
     plan_tour,
 )
 from sim.world import generate_world
@@ -215,3 +217,19 @@ def test_camera_config_refuses_impossible_ranges():
         CameraConfig(wobble_roll_deg=-1.0)
     with pytest.raises(ValueError):
         CameraConfig.preset("drone")
+
+
+def test_camera_options_replace_the_presets_ranges():
+    """test that a range option (one number or LOW,HIGH) replaces that range of the preset and
+    keeps the rest, and that malformed or impossible ones raise naming the option."""
+    assert parse_range("1.5", "--camera-height") == (1.5, 1.5)
+    assert parse_range("0.3,1.0", "--camera-height") == (0.3, 1.0)
+    cam = camera_config("handheld", height_m=(0.5, 0.5))
+    assert cam.height_m == (0.5, 0.5) and cam.roll_deg == CameraConfig.preset("handheld").roll_deg
+    assert camera_config() == CameraConfig()
+    with pytest.raises(ValueError, match="--camera-pitch"):
+        parse_range("low", "--camera-pitch")
+    with pytest.raises(ValueError, match="--camera-roll"):
+        parse_range("1,2,3", "--camera-roll")
+    with pytest.raises(ValueError, match="height_m"):
+        camera_config("robot", height_m=(1.0, 0.3))
