@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -92,6 +93,33 @@ def test_a_tour_turned_any_way_has_its_up_found(tour, seed) -> None:
     est = find_up(c2ws, depth)
     assert _deg(est.up, world[:3, :3] @ Z) < 1.0
     assert est.floor.camera_height_m == pytest.approx(1.5, abs=0.05)
+
+
+def _rolled(frame: TourFrame, deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's depth and pose as a camera rolled by ``deg`` about its optical axis would
+    see it (the image turned about the principal point; square pixels)."""
+    h, w = frame.depth_m.shape
+    m = cv2.getRotationMatrix2D((frame.intr.cx, frame.intr.cy), deg, 1.0)
+    d = cv2.warpAffine(frame.depth_m, m, (w, h), flags=cv2.INTER_NEAREST)
+    a = math.radians(deg)  # the new image's rays are the old ones turned by a about z
+    roll = np.eye(4)
+    roll[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    return d, frame.c2w @ roll
+
+
+def test_a_camera_that_rolls_has_its_up_found_from_the_floor(tour) -> None:
+    """test that cameras rolling up to ±40° (not level: the cameras' estimate is not trusted)
+    still get the floor's up, chosen by their mean image-down."""
+    rng = np.random.default_rng(0)
+    world = _rotation(5)
+    depth, c2ws = DepthEvidence(), []
+    for f in tour:
+        d, c2w = _rolled(f, float(rng.uniform(-40, 40)))
+        c2ws.append(world @ c2w)
+        depth.offer(d, f.intr, c2ws[-1])
+    est = find_up(c2ws, depth)
+    assert "not level" in est.evidence["cameras"]
+    assert _deg(est.up, world[:3, :3] @ Z) < 1.0
 
 
 def test_the_ingest_turns_a_rotated_recording_z_up(tour, tmp_path) -> None:
