@@ -1,7 +1,9 @@
 """``emqa bench``: what a user waits for, measured on a generated tour and synthetic memories.
 
-- ingest: in process (decode, encoder, projection, memory update, temporal, persist per frame)
-  and over HTTP against the real server on localhost, parts of ``part_frames`` frames;
+- ingest: in process (decode, prepare: the frames at the working resolution on the models'
+  device, encoder, projection, memory update, temporal, persist per frame) and over HTTP
+  against the real server on localhost on the same device, parts of ``part_frames`` frames; the
+  tour rendered at ``size`` (320x240 by default; 640x480 as a Kinect's frames);
 - ask: one question on a warm memory of 250x250, 500x500 and 1000x1000 cells (answer, mask,
   regions, PNG: everything of ``POST /ask`` but HTTP), p50 / p99; 8 questions together against
   8 one by one;
@@ -9,12 +11,14 @@
 - the same on the reference path (`Pipeline.set_fast(False)`: fp32, frame by frame, the whole
   map through the LingUNet for each question), and the speedups over it.
 
-Wall-clock times: a shared machine gives noisy figures; the JSON says the machine and threads.
+Wall-clock times: a shared machine gives noisy figures; the JSON says the machine, threads and
+device (on CUDA each stage's time ends with a synchronize, so the stages add up to the wall).
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import platform
@@ -26,8 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.device import describe_device
 from models.memory import SceneMemory, quantise_probs
-from models.pipeline import Pipeline, native_bf16
+from models.pipeline import Pipeline
 from models.temporal import TemporalState
 from service._allocator import tune_allocator
 from service._local_server import local_server
@@ -43,7 +48,15 @@ __all__ = ["run_bench", "write_plots"]
 SIZES = (250, 500, 1000)
 FORMS = ("where did you see the {}?", "where did you first see the {}?",
          "where did you last see the {}?")  # fmt: skip
-STAGES = ("decode", "encoder", "projection", "memory_update", "temporal", "persist")
+STAGES = ("decode", "prepare", "encoder", "projection", "memory_update", "temporal", "persist")
+
+
+def _sync(pipe: Pipeline) -> Callable[[], None]:
+    """A function that waits for the pipeline's device to finish its queued work (nothing to
+    wait for on the CPU), so that a stage's time is its own."""
+    if pipe.device.type == "cuda":
+        return functools.partial(torch.cuda.synchronize, pipe.device)
+    return lambda: None
 
 
 def _machine() -> dict:
@@ -97,6 +110,7 @@ def ingest_in_process(
     while the house does not: time against length, and the memory's size and the process's
     RSS at the end of each walk."""
     batch = batch or pipe.cfg.encode_batch
+    sync = _sync(pipe)
     t = dict.fromkeys(STAGES, 0.0)
     per_walk: list[dict] = []
     frames = list(frames) * walks
@@ -109,22 +123,30 @@ def ingest_in_process(
             t0 = time.perf_counter()
             f = _frames(frames[lo : lo + batch])
             t1 = time.perf_counter()
-            logits, feats = pipe.encode_for_memory(f)
+            f = pipe.prepare_frames(f)  # as `Pipeline.update_memory`
+            sync()
             t2 = time.perf_counter()
-            proj = pipe.grow_and_project(state, feats, f)  # as `Pipeline.add_encoded`
+            logits, feats = pipe.encode_for_memory(f)
+            sync()
             t3 = time.perf_counter()
+            proj = pipe.grow_and_project(state, feats, f)  # as `Pipeline.add_encoded`
+            sync()
+            t4 = time.perf_counter()
             probs = None if state.evidence is None else quantise_probs(proj.at_winners(logits))
             new = pipe.memory_model.update(state.features, proj, quant, state.observed,
                                            state.top_mm, pipe.cfg.height_gate_m, state.evidence,
                                            probs)  # fmt: skip
-            t4 = time.perf_counter()
-            state.record(proj, new)
+            sync()
             t5 = time.perf_counter()
+            state.record(proj, new)
+            sync()
+            t6 = time.perf_counter()
             t["decode"] += t1 - t0 + decode_s * len(f)  # file decoding + tensors
-            t["encoder"] += t2 - t1
-            t["projection"] += t3 - t2
-            t["memory_update"] += t4 - t3
-            t["temporal"] += t5 - t4
+            t["prepare"] += t2 - t1
+            t["encoder"] += t3 - t2
+            t["projection"] += t4 - t3
+            t["memory_update"] += t5 - t4
+            t["temporal"] += t6 - t5
             done += len(f)
             if done % part_frames < batch or done == len(frames):  # a part ends: persist
                 t0 = time.perf_counter()
@@ -151,12 +173,14 @@ def ingest_in_process(
 def ingest_reference(pipe: Pipeline, frames: list[TourFrame], decode_s: float) -> dict:
     """Frame by frame on the reference path (fp32 eager, no batching)."""
     pipe.set_fast(False)
+    sync = _sync(pipe)
     try:
         state = pipe.new_state()
         t_model, curve = 0.0, []
         for i, frame in enumerate(frames, start=1):
             t0 = time.perf_counter()
             pipe.update_memory(state, _frames([frame]))
+            sync()
             t_model += time.perf_counter() - t0
             curve.append((i, t_model + decode_s * i))
     finally:
@@ -179,12 +203,13 @@ def write_parts(frames: list[TourFrame], part_frames: int, work: Path) -> list[P
 
 
 def ingest_http(
-    frames: list[TourFrame], weights_dir: Path | None, part_frames: int, work: Path
-) -> dict:
-    """Parts POSTed in order to `emqa serve` on localhost while it ingests; frames / (first
-    byte sent to the memory holding every frame)."""
+    frames: list[TourFrame], weights_dir: Path | None, part_frames: int, work: Path,
+    device: str = "cpu",
+) -> dict:  # fmt: skip
+    """Parts POSTed in order to `emqa serve --device device` on localhost while it ingests;
+    frames / (first byte sent to the memory holding every frame)."""
     parts = write_parts(frames, part_frames, work)
-    args = ["--data-dir", str(work / "data")]
+    args = ["--data-dir", str(work / "data"), "--device", device]
     if weights_dir is not None:
         args += ["--weights-dir", str(weights_dir)]
     with local_server(args, work / "server.log") as client:
@@ -289,8 +314,11 @@ def memory_size(state: SceneMemory, work: Path, quant: int) -> dict:
 
 
 def run_bench(
-    pipe: Pipeline, weights_dir: Path | None, quick: bool, say: Callable[[str], None]
-) -> dict:
+    pipe: Pipeline, weights_dir: Path | None, quick: bool, say: Callable[[str], None],
+    size: tuple[int, int] = (320, 240),
+) -> dict:  # fmt: skip
+    """Everything of the module docstring on ``pipe``'s device (the server of the HTTP ingest
+    too), the tour rendered at ``size`` = (width, height)."""
     n_frames = 160 if quick else 1000
     part_frames = 40 if quick else 100
     reps = 8 if quick else 40
@@ -298,9 +326,10 @@ def run_bench(
     walks = 1 if quick else 2  # the full run: 2,000 frames in process, the tour walked twice
     with tempfile.TemporaryDirectory(prefix="emqa-bench-") as tmp:
         work = Path(tmp)
-        say(f"rendering a {n_frames}-frame tour")
+        say(f"rendering a {n_frames}-frame tour at {size[0]}x{size[1]}")
         tour = work / "tour.mcap"
-        write_tour(3, tour, "test", WorldConfig(), max_frames=n_frames)
+        write_tour(3, tour, "test", WorldConfig(width=size[0], height=size[1]),
+                   max_frames=n_frames)  # fmt: skip
         frames, decode_s = _decode(tour)
         say("ingest, in process")
         fast = ingest_in_process(pipe, frames, decode_s, part_frames, work, walks=walks)
@@ -308,7 +337,7 @@ def run_bench(
         ref_frames = frames[: min(len(frames), 120 if quick else 400)]
         ref = ingest_reference(pipe, ref_frames, decode_s)
         say("ingest over HTTP")
-        http = ingest_http(frames, weights_dir, part_frames, work)
+        http = ingest_http(frames, weights_dir, part_frames, work, str(pipe.device))
         say("ask")
         ask = bench_ask(pipe, sizes, reps)
         say("ask, reference path")
@@ -321,13 +350,18 @@ def run_bench(
         mem_ref = memory_size(fast["state"], work, quant=0)  # the fp32 file
     n_in = fast["curve"][-1][0]
     half = next(s for n, s in fast["curve"] if n >= n_in // 2)
+    fast_dtype = str(pipe.autocast_dtype).removeprefix("torch.")
+    if fast_dtype != "float32":
+        fast_dtype += " autocast"
+    width, height = frames[0].intr.width, frames[0].intr.height
+    machine = {**_machine(), **describe_device(pipe.device)}
     result = {
-        "machine": {**_machine(), "dtype": ("bfloat16 autocast" if native_bf16() else "float32")
-                    + " (fast), float32 (reference)"},
+        "machine": {**machine, "dtype": f"{fast_dtype} (fast), float32 (reference)"},
         "tour": {
             "frames": len(frames),
-            "width": frames[0].intr.width,
-            "height": frames[0].intr.height,
+            "width": width,
+            "height": height,
+            "working_size": list(pipe.cfg.working_size(width, height)),
             "part_frames": part_frames,
         },
         "ingest_fps": fast["fps"],

@@ -18,7 +18,7 @@ from service.bench import (
     synthetic_memory,
     write_plots,
 )
-from service.engine import _TINY_ENCODER, _TINY_LINGUNET_WIDTH, _TINY_MEMORY
+from service.engine import _TINY_ENCODER, _TINY_LINGUNET_WIDTH, _TINY_MEMORY, _frames
 from storage.tourfile import read_frames
 
 
@@ -55,8 +55,8 @@ def test_ingest_stages_and_plots(tour, tmp_path) -> None:
     pipe = _pipe()
     frames = [f for p in tour.parts for f in read_frames(p)][:20]
     fast = ingest_in_process(pipe, frames, 0.001, part_frames=10, out_dir=tmp_path)
-    assert set(fast["stages_ms"]) == {"decode", "encoder", "projection", "memory_update",
-                                      "temporal", "persist"}  # fmt: skip
+    assert set(fast["stages_ms"]) == {"decode", "prepare", "encoder", "projection",
+                                      "memory_update", "temporal", "persist"}  # fmt: skip
     assert fast["curve"][-1][0] == 20 and fast["fps"] > 0
     assert fast["state"].n_frames == 20 and (tmp_path / "memory.safetensors").exists()
     assert [w["frames"] for w in fast["walks"]] == [20]
@@ -74,3 +74,22 @@ def test_ingest_stages_and_plots(tour, tmp_path) -> None:
     for p in write_plots(json.loads(json.dumps(result)), tmp_path / "plots"):
         img = cv2.imread(str(p))
         assert img is not None and img.shape[0] > 100 and np.ptp(img) > 0
+
+
+def test_the_in_process_ingest_reads_large_frames_at_the_working_width(
+    tour, tmp_path, device: torch.device
+) -> None:
+    """test that the bench's in-process ingest, on the pipeline's device, reads frames wider
+    than ``working_width`` as `Pipeline.update_memory` does: the same memory."""
+    from dataclasses import replace
+
+    pipe = _pipe()
+    pipe = Pipeline(pipe.encoder, pipe.memory_model, pipe.lingunet, pipe.question_encoder,
+                    replace(pipe.cfg, working_width=80), device=device)  # fmt: skip
+    frames = [f for p in tour.parts for f in read_frames(p)][:12]
+    assert frames[0].intr.width == 160
+    got = ingest_in_process(pipe, frames, 0.001, part_frames=6, out_dir=tmp_path)["state"]
+    assert got.features.device.type == device.type
+    want = pipe.update_memory(pipe.new_state(), _frames(frames))
+    assert got.geom == want.geom and torch.equal(got.features, want.features)
+    assert pipe.prepare_frames(_frames(frames[:2])).rgb.shape[-2:] == (60, 80)
