@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from service.cli._device import add_device_options, device_from
 from service.settings import DEFAULT_WEIGHTS_DIR
 
 __all__ = ["add_parser", "run"]
@@ -19,6 +20,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     bp.add_argument("--json", default=None, help="also write the result here")
     bp.add_argument("--plots", default=None, help="write the two plots (PNG) to this folder")
     bp.add_argument("--weights-dir", default=None, help="weights (default: the shipped ones)")
+    bp.add_argument("--size", type=_size, default=(320, 240), metavar="WxH",
+                    help="the tour's frames (default 320x240; 640x480: a Kinect's)")  # fmt: skip
+    add_device_options(bp)
     bp.set_defaults(func=run)
     bench = bp.add_subparsers(dest="bench", required=False)
     bsim = bench.add_parser("sim", help="rendering frames/s on furnished, textured houses")
@@ -28,6 +32,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     bsim.add_argument("--height", type=int, default=240)
     bsim.add_argument("--json", default=None, help="also write the result here")
     return bp
+
+
+def _size(value: str) -> tuple[int, int]:
+    w, sep, h = value.lower().partition("x")
+    if not (sep and w.isdigit() and h.isdigit() and int(w) >= 16 and int(h) >= 16):
+        raise argparse.ArgumentTypeError(f"{value!r}: expected WIDTHxHEIGHT, e.g. 640x480")
+    return int(w), int(h)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,6 +61,7 @@ def _bench(args: argparse.Namespace) -> int:
     from models.pipeline import Pipeline
     from service.bench import run_bench, summary_table, to_json, write_plots
 
+    device = device_from(args)  # exit 2 with why before any work
     wdir = Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR
     if not (wdir / "pipeline.json").is_file():
         sys.stderr.write(f"emqa: error: no weights in {wdir} (pipeline.json); train or pass "
@@ -60,7 +72,8 @@ def _bench(args: argparse.Namespace) -> int:
         sys.stderr.write(f"bench: {msg}\n")
         sys.stderr.flush()
 
-    result = run_bench(Pipeline.from_dir(wdir), wdir, args.quick, say)
+    pipe = Pipeline.from_dir(wdir, device=device, cuda_precision=args.cuda_precision)
+    result = run_bench(pipe, wdir, args.quick, say, size=args.size)
     if args.plots:
         for p in write_plots(result, Path(args.plots)):
             say(f"wrote {p}")

@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from service.cli._device import add_device_options, device_from
 from service.settings import DEFAULT_WEIGHTS_DIR
 
 __all__ = ["add_parser", "run"]
@@ -58,6 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--switch-interval-ms", type=float, default=0.5,
         help="the interpreter's thread switch interval (Python's default: 5 ms)",
     )  # fmt: skip
+    add_device_options(serve)
     serve.set_defaults(func=run)
     return serve
 
@@ -65,10 +67,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from models.pipeline import CudaPrecision
     from service._http import header_timeout_protocol
     from service.app import create_app
     from service.settings import ModelPreset, Settings
 
+    device_from(args)  # exit 2 with why before anything starts
     settings = Settings(
         data_dir=Path(args.data_dir),
         weights_dir=Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR,
@@ -80,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
         header_timeout_s=args.header_timeout_s,
         max_pending_asks=args.max_pending_asks,
         switch_interval_ms=args.switch_interval_ms,
+        device=args.device,
+        cuda_precision=CudaPrecision(args.cuda_precision),
     )
     logging.getLogger("emqa").info("serving on http://%s:%d", args.host, args.port)
     # the inference thread's many short torch calls each take the GIL back from request
