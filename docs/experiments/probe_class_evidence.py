@@ -27,11 +27,13 @@ import numpy as np
 import torch
 
 import models.pipeline as P
-from models import evaluate as E
-from models._evalmodels import Method, load_models
+from lab._evalmodels import Method, load_models
+from lab.evaluate import QUESTION_TYPES
+from lab.ingest import EvalConfig, _channels_last, _ingest_tour, _Timer
+from lab.metrics import mask_scores, to_grid
+from lab.outputs import _map_input
 from models.lingunet import decoder_prior_logits
 from models.memory import quantise_probs
-from models.metrics import mask_scores, to_grid
 from models.question import question_category_ids
 
 SHARES = (0.0, 0.25, 0.35, 0.5, 0.75, 1.0)
@@ -47,7 +49,7 @@ def ingested(models, tour: Path, cache: Path):
     if path.exists():
         return torch.load(path, weights_only=False)
     t0 = time.perf_counter()
-    ing = E._ingest_tour(tour, models, METHODS, E.EvalConfig(), E._Timer())
+    ing = _ingest_tour(tour, models, METHODS, EvalConfig(), _Timer())
     ing.state.cache.clear()
     torch.save(ing, path)
     print(f"ingested {tour.name} in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -65,7 +67,7 @@ def tour_parts(models, head, ing):
     obs = state.observed_map()
     mm = models.ingest.memory_model
     dec = mm.class_probs(mm.decoder_input(state), obs).float()
-    x = E._map_input(head, state, state.temporal_map)
+    x = _map_input(head, state, state.temporal_map)
     q = ing.q_emb[Method.OURS_TEMPORAL]
     zero = torch.zeros(len(texts), *obs.shape)
     own = torch.cat([head.lingunet.answer_batch(x, q[i : i + 4], zero[i : i + 4])
@@ -78,7 +80,7 @@ def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     models = load_models(weights)
-    E._channels_last(models)
+    _channels_last(models)
     if models.ingest.cfg.evidence_weight <= 0:
         models.ingest.cfg = dataclasses.replace(models.ingest.cfg, evidence_weight=0.35)
     head = models.heads[Method.OURS_TEMPORAL]
@@ -117,7 +119,7 @@ def write_table(scores: dict[str, list[float]], types: list[str], tours: list[st
     for key, v in scores.items():
         v = np.array(v)
         table[key] = [round(100 * float(v.mean()), 2)] + [
-            round(100 * float(v[kinds == k].mean()), 2) for k in E.QUESTION_TYPES
+            round(100 * float(v[kinds == k].mean()), 2) for k in QUESTION_TYPES
         ]
         print(key, table[key])
     Path(out).write_text(json.dumps({"questions": len(types), "tours": tours, "iou": table},

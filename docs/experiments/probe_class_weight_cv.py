@@ -4,7 +4,7 @@
 
 Uses `probe_class_evidence.py`'s cache of ingested tours. Splits the tours into two folds
 (even and odd positions); for each search setting (the factors tried on a weight, the number
-of passes) fits `models.evaluate.fit_class_weights` on one fold and scores Ours+temporal on the
+of passes) fits `lab.calibrate.fit_class_weights` on one fold and scores Ours+temporal on the
 other, at the threshold the fit chose, against the same fold with no class weights at 0.3 (the
 calibrated threshold before). WEIGHTS' own class weights are cleared first. Prints and writes,
 per setting and fold: the fitted fold's IoU before and after, the held-out fold's IoU without
@@ -19,8 +19,9 @@ from pathlib import Path
 
 import torch
 
-from models import evaluate as E
-from models._evalmodels import Method, load_models
+from lab._evalmodels import Method, load_models
+from lab.calibrate import _fit_ious, _fit_tour, fit_class_weights, set_class_weights
+from lab.ingest import _channels_last
 
 sys.path.insert(0, str(Path(__file__).parent))
 from probe_class_evidence import ingested
@@ -32,23 +33,23 @@ SETTINGS = (((0.5, 0.7, 1.4, 2.0), 1), ((0.5, 0.7, 1.4, 2.0), 2), ((0.7, 1.4), 1
 @torch.no_grad()
 def main(weights: str, cache_dir: str, out: str, tours: list[str]) -> None:
     models = load_models(weights)
-    E._channels_last(models)
+    _channels_last(models)
     ot = Method.OURS_TEMPORAL
     head = models.heads[ot]
-    E.set_class_weights(head, ())
+    set_class_weights(head, ())
     ings = [ingested(models, Path(t), Path(cache_dir)) for t in tours]
     for ing in ings:
         ing.state.cache.clear()
-    parts = [E._fit_tour(ing, head, ot) for ing in ings]
+    parts = [_fit_tour(ing, head, ot) for ing in ings]
     even, odd = list(range(0, len(ings), 2)), list(range(1, len(ings), 2))
     result = []
     for factors, rounds in SETTINGS:
         for fit_on, held in ((even, odd), (odd, even)):
-            fit = E.fit_class_weights([ings[k] for k in fit_on], models, ot, THRESHOLDS,
+            fit = fit_class_weights([ings[k] for k in fit_on], models, ot, THRESHOLDS,
                                       factors, rounds)  # fmt: skip
             rest = [parts[k] for k in held]
-            with_w = E._fit_ious(rest, head, fit["class_weights"], THRESHOLDS)
-            without = E._fit_ious(rest, head, [1.0] * len(fit["class_weights"]), THRESHOLDS)
+            with_w = _fit_ious(rest, head, fit["class_weights"], THRESHOLDS)
+            without = _fit_ious(rest, head, [1.0] * len(fit["class_weights"]), THRESHOLDS)
             at = THRESHOLDS.index(fit["threshold"])
             row = {
                 "factors": factors,

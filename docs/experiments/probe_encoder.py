@@ -2,9 +2,9 @@
 
     python3 docs/experiments/probe_encoder.py [--flip] weights val-00500-800.mcap ...
 
-For each tour, 64 frames evenly spaced (every 5th frame read, as `models.train._eval_encoder`
+For each tour, 64 frames evenly spaced (every 5th frame read, as `lab.train_encoder._eval_encoder`
 reads a val tour), prints the encoder's pixel accuracy, its mIoU over the classes present
-(`models.train._seg_iou`) and what the void pixels (walls, floors) are taken for. ``--flip``
+(`lab.train_encoder._seg_iou`) and what the void pixels (walls, floors) are taken for. ``--flip``
 also prints the mIoU of the test-time mirroring that `PipelineConfig.encoder_flip` applies
 (the mean of the frame's and its mirror's logits, the mirror's mirrored back) and, at the end,
 both means.
@@ -15,9 +15,9 @@ import sys
 import numpy as np
 import torch
 
-from models.data import load_house
+from lab.data import load_house
+from lab.train_encoder import _seg_iou
 from models.encoder import RGBDEncoder
-from models.train import _seg_iou
 from storage.conventions import CATEGORIES
 
 NAMES = ("void", *CATEGORIES)

@@ -27,17 +27,11 @@ import numpy as np
 import torch
 
 import models.memory as memory
-from models._evalmodels import Method, load_models
-from models.evaluate import (
-    EvalConfig,
-    _channels_last,
-    _ingest_tour,
-    _Timer,
-    _topdown_outputs,
-    set_timing_weight,
-)
+from lab._evalmodels import Method, load_models
+from lab.ingest import EvalConfig, _channels_last, _ingest_tour, _Timer
+from lab.metrics import mask_scores, to_grid
+from lab.outputs import _topdown_outputs, set_timing_weight
 from models.instances import instance_times
-from models.metrics import mask_scores, to_grid
 from models.question import QuestionType, parse_question
 from storage.conventions import category_id
 

@@ -26,11 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models import evaluate as E
-from models._evalmodels import Method, load_models
+from lab._evalmodels import Method, load_models
+from lab.ingest import _channels_last
+from lab.metrics import to_grid
+from lab.outputs import _map_input
 from models.instances import MIN_INSTANCE_CELLS, instance_times
 from models.lingunet import decoder_prior_logits
-from models.metrics import to_grid
 from models.question import QuestionType, parse_question, question_category_ids
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -44,7 +45,7 @@ def classify(ing, head) -> collections.Counter:
     obs = state.observed_map()
     m = head.answer_map(state)  # the blend, class-weighted as the head answers
     cats = question_category_ids(texts)
-    x = E._map_input(head, state, state.temporal_map)
+    x = _map_input(head, state, state.temporal_map)
     q = ing.q_emb[Method.OURS_TEMPORAL]
     priors = head.answer_priors(decoder_prior_logits(m), texts)
     p0 = torch.cat([torch.sigmoid(head.lingunet.answer_batch(x, q[i : i + 4], priors[i : i + 4]))
@@ -100,7 +101,7 @@ def classify(ing, head) -> collections.Counter:
 @torch.no_grad()
 def main(weights: str, cache_dir: str, tours: list[str]) -> None:
     models = load_models(weights)
-    E._channels_last(models)
+    _channels_last(models)
     head = models.heads[Method.OURS_TEMPORAL].set_fast(False)
     total = collections.Counter()
     for tour in map(Path, tours):
