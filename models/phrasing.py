@@ -104,13 +104,13 @@ class ParsedQuestion:
             object.__setattr__(self, "categories", (self.category,))
 
     def template(self, category: str | None = None) -> str:
-        """The question engine's template for ``category`` (default: the first object) with
-        this question's type: the text the models see."""
+        """The question engine's template (`sim.questions`) for ``category`` (default: the
+        first object) with this question's type: the text the models see."""
         cat = category or self.category
         if cat is None:
             raise QuestionError("a question about a room names no object to answer with a mask")
         when = "" if self.type is QuestionType.SPATIAL else f"{self.type.value} "
-        return f"where did you {when}see the {cat}?"
+        return f"where did you {when}see the {cat.replace('_', ' ')}?"
 
 
 # -- words ----------------------------------------------------------------------------------

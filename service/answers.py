@@ -36,7 +36,7 @@ from service.schemas import (
     WhenAnswer,
 )
 from sim.questions import SEEN_FRACTION, intervals
-from storage.conventions import CATEGORIES, MapGeometry, category_id
+from storage.conventions import CATEGORIES, MapGeometry
 
 if TYPE_CHECKING:
     from service.context import ServiceContext
@@ -225,12 +225,12 @@ class RoomsNotSupported(QuestionError):
 
 
 class CategoryNotInModel(QuestionError):
-    def __init__(self, category: str, known: int) -> None:
+    def __init__(self, category: str, known: tuple[str, ...]) -> None:
         super().__init__(
-            f"the loaded model knows {known} categories; {category!r} needs weights trained on "
-            f"{len(CATEGORIES)}", reason="category_not_in_model",
+            f"the loaded model knows {len(known)} categories; {category!r} needs weights "
+            f"trained on {len(CATEGORIES)}", reason="category_not_in_model",
         )  # fmt: skip
-        self.detail |= {"category": category, "model_categories": list(CATEGORIES[:known])}
+        self.detail |= {"category": category, "model_categories": list(known)}
 
 
 def _mask(b64: str) -> np.ndarray:
@@ -251,9 +251,9 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
     parsed = parse_question(req.question)
     if parsed.kind in (QuestionKind.ROOM_OF, QuestionKind.ROOM_CONTENTS) or parsed.room:
         raise RoomsNotSupported(req.question)
-    known = ctx.engine.pipeline.memory_model.config.num_classes - 1
+    known = ctx.engine.pipeline.categories
     for cat in parsed.categories:
-        if category_id(cat) > known:
+        if cat not in known:
             raise CategoryNotInModel(cat, known)
     templates = [parsed.template(c) for c in parsed.categories]
     assert parsed.category is not None  # only room questions name no object

@@ -62,7 +62,7 @@ def test_the_question_engines_templates_parse_as_before(category: str, qtype: Qu
     """test that every template of the question engine parses to its type and category and
     is its own template."""
     when = "" if qtype is QuestionType.SPATIAL else f"{qtype.value} "
-    text = f"where did you {when}see the {category}?"
+    text = f"where did you {when}see the {category.replace('_', ' ')}?"  # as sim.questions
     p = parse_question(text)
     assert (p.kind, p.type, p.category, p.categories, p.room) == (
         QuestionKind.WHERE, qtype, category, (category,), None)  # fmt: skip
