@@ -40,7 +40,7 @@ from service._plot import line_chart
 from service.answers import png_base64, regions
 from service.engine import MemoryEngine, _frames
 from sim.world import WorldConfig, write_tour
-from storage.conventions import CATEGORIES, MapGeometry
+from storage.conventions import MapGeometry
 from storage.tourfile import TourFrame, TourWriter, read_frames
 
 __all__ = ["run_bench", "write_plots"]
@@ -71,8 +71,9 @@ def _machine() -> dict:
             "malloc_tuned": tune_allocator()}  # fmt: skip
 
 
-def _questions() -> list[str]:
-    return [form.format(c) for c in CATEGORIES for form in FORMS]
+def _questions(pipe: Pipeline) -> list[str]:
+    """The templates about every category the pipeline's model knows (`Pipeline.categories`)."""
+    return [form.format(c.replace("_", " ")) for c in pipe.categories for form in FORMS]
 
 
 def _pct(xs: list[float]) -> dict[str, float]:
@@ -275,7 +276,7 @@ def _ask_once(pipe: Pipeline, state: SceneMemory, question: str, threshold: floa
 def bench_ask(pipe: Pipeline, sizes: tuple[int, ...], reps: int) -> dict:
     """p50/p99 of one question on a warm memory per map size, the cold first question after
     the memory changed, and 8 questions together against one by one."""
-    qs = _questions()
+    qs = _questions(pipe)
     out: dict[str, dict] = {}
     for side in sizes:
         state = synthetic_memory(pipe, side)

@@ -20,7 +20,7 @@ import numpy as np
 from service._local_server import Server, repo_env
 from service.reliability._tour import Parts
 from service.settings import DEFAULT_WEIGHTS_DIR
-from storage.conventions import CATEGORIES
+from storage.conventions import PAPER_CATEGORIES
 
 __all__ = ["run_load"]
 
@@ -51,7 +51,7 @@ def _pct(xs: list[float]) -> dict[str, float | int]:
 def _client(url: str, ask_tour: str, parts: Parts, share: float, stop: float, seed: int,
             tally: _Tally) -> None:  # fmt: skip
     rng = random.Random(seed)
-    questions = [f.format(c) for c in CATEGORIES for f in FORMS]
+    questions = [f.format(c) for c in PAPER_CATEGORIES for f in FORMS]  # the shipped weights'
     blobs = [p.read_bytes() for p in parts.paths]
     own, next_part = None, 1
     with httpx.Client(base_url=url, timeout=60) as c:
