@@ -7,13 +7,23 @@ import json
 import sys
 from pathlib import Path
 
+from service.cli._device import add_device_options, device_from
+
 __all__ = ["add_parser", "run"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``train`` to the ``emqa`` sub-commands ``sub``."""
     tr = sub.add_parser("train", help="train the models from generated tours, stage by stage")
-    tr.add_argument("--data", required=True, help="folder with train/ and val/ tours (.mcap)")
+    tr.add_argument(
+        "--recipe",
+        default=None,
+        metavar="RECIPE.json",
+        help="run a whole recipe (lab/recipe.py): its tours, every stage, the calibration; "
+        "resumable; the other training options then come from the recipe",
+    )
+    tr.add_argument("--work", default="data", help="with --recipe: where its tours go")
+    tr.add_argument("--data", default=None, help="folder with train/ and val/ tours (.mcap)")
     tr.add_argument("--out", default="weights", help="weights folder (default: weights)")
     tr.add_argument(
         "--stage",
@@ -70,6 +80,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default="none",
         help="memories built from noisy poses: none | independent:K | drift[:K]",
     )
+    add_device_options(tr, precision=False)  # the encoder stage's; the others train on the CPU
     tr.set_defaults(func=run)
     return tr
 
@@ -78,6 +89,13 @@ def run(args: argparse.Namespace) -> int:
     from lab.train import STAGES, train
     from models.pose_noise import PoseNoise
 
+    if args.recipe is not None:
+        return _run_recipe(args)
+    if args.data is None:
+        sys.stderr.write("emqa: error: train needs --data FOLDER (tours) or --recipe FILE\n")
+        return 2
+
+    device_from(args)  # exit 2 with why before any work
     if not 0.0 <= args.encoder_recolour <= 1.0:
         sys.stderr.write(f"emqa: error: --encoder-recolour is a probability in [0, 1], not "
                          f"{args.encoder_recolour}\n")  # fmt: skip
@@ -107,6 +125,25 @@ def run(args: argparse.Namespace) -> int:
                    encoder_recolour=args.encoder_recolour,
                    encoder_height=args.encoder_height,
                    feat_upsample=args.feat_upsample, encoder_init=args.encoder_init,
-                   encoder_lr=args.encoder_lr)  # fmt: skip
+                   encoder_lr=args.encoder_lr, device=args.device)  # fmt: skip
+    print(json.dumps(record))
+    return 0
+
+
+def _run_recipe(args: argparse.Namespace) -> int:
+    from lab.recipe import RecipeError, load_recipe, run_recipe
+
+    def say(msg: str) -> None:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+    try:
+        recipe = load_recipe(args.recipe)
+        device = getattr(args, "device", "cpu")
+        record = run_recipe(recipe, args.out, args.work, say, restart=args.restart,
+                            device=device)  # fmt: skip
+    except RecipeError as e:
+        sys.stderr.write(f"emqa: error: {e}\n")
+        return 2
     print(json.dumps(record))
     return 0

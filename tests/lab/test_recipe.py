@@ -1,0 +1,88 @@
+"""The training recipe file: checked before it runs, and run end to end on tiny tours."""
+
+import json
+
+import pytest
+
+from lab.recipe import RecipeError, load_recipe, run_recipe
+
+_TINY_WORLD = {"width": 160, "height": 120, "house": {"max_rooms": 3, "max_area_m2": 50.0}}
+
+
+def _write(tmp_path, recipe: dict):
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps(recipe))
+    return path
+
+
+def _tiny() -> dict:
+    return {
+        "name": "tiny",
+        "world": _TINY_WORLD,
+        "data": [
+            {"split": "train", "houses": 1, "seed_base": 3, "max_frames": 60},
+            {"split": "val", "houses": 1, "seed_base": 501, "max_frames": 40},
+        ],
+        "stages": [{"stage": s, "minutes": 0.01} for s in ("encoder", "memory", "qa")],
+    }
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"stages": [{"stage": "decoder", "minutes": 1}]}, "recipe.stages[0].stage"),
+        ({"stages": [{"stage": "qa", "minutes": 0}]}, "recipe.stages[0].minutes"),
+        ({"stages": [{"stage": "qa", "minutes": 1, "recolour": 0.5}]}, "unknown keys"),
+        ({"data": [{"split": "val", "houses": 1}]}, "no train block"),
+        ({"data": [{"split": "train", "houses": 0}]}, "recipe.data[0].houses"),
+        ({"world": {"colour": 1}}, "recipe.world: unknown keys ['colour']"),
+        ({"world": {"house": {"rooms": 2}}}, "HouseConfig has no fields ['rooms']"),
+        ({"calibrate": {"split": "test"}}, "calibrate on val houses"),
+        ({"feat_upsample": 3}, "recipe.feat_upsample"),
+    ],
+)
+def test_a_recipe_that_cannot_run_is_refused_by_name_before_anything_runs(
+    tmp_path, change, named
+) -> None:
+    """test that a wrong stage, option, count, world field or calibration split is refused
+    with a message naming it, before any tour is written."""
+    with pytest.raises(RecipeError, match=named.replace("[", r"\[").replace("]", r"\]")):
+        load_recipe(_write(tmp_path, {**_tiny(), **change}))
+    assert not (tmp_path / "work").exists()
+
+
+def test_a_file_that_is_not_a_recipe_is_refused(tmp_path) -> None:
+    """test that a missing file and a file that is not JSON are refused with the path."""
+    with pytest.raises(RecipeError, match=r"nowhere\.json"):
+        load_recipe(tmp_path / "nowhere.json")
+    (tmp_path / "r.json").write_text("{stages:")
+    with pytest.raises(RecipeError, match="not JSON"):
+        load_recipe(tmp_path / "r.json")
+
+
+def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_path) -> None:
+    """test that a recipe writes its tours, trains its stages into weights that load, records
+    itself (name, sha256, content) in train_log.json, resumes without redoing anything, and
+    refuses to continue a folder that another recipe made."""
+    from models.pipeline import Pipeline
+
+    recipe = load_recipe(_write(tmp_path, _tiny()))
+    out, work = tmp_path / "weights", tmp_path / "work"
+    said: list[str] = []
+    record = run_recipe(recipe, out, work, said.append)
+    assert sorted(p.name for p in (work / "data" / "train").iterdir()) == ["train-00003.mcap"]
+    assert sorted(p.name for p in (work / "data" / "val").iterdir()) == ["val-00501.mcap"]
+    assert {"encoder", "memory", "qa"} <= set(record)
+    log = json.loads((out / "train_log.json").read_text())
+    assert log["recipe"]["name"] == "tiny" and log["recipe"]["sha256"] == recipe.sha256
+    assert log["recipe"]["recipe"] == _tiny()
+    Pipeline.from_dir(out)  # the weights load as the service loads them
+
+    said.clear()
+    run_recipe(recipe, out, work, said.append)
+    assert not any(m.startswith("data:") for m in said)
+    assert sum("already trained" in m for m in said) == 3
+
+    other = load_recipe(_write(tmp_path, {**_tiny(), "name": "other"}))
+    with pytest.raises(RecipeError, match="made by another recipe"):
+        run_recipe(other, out, work, said.append)
