@@ -240,22 +240,29 @@ def tour_files(
     progress: Progress | None = None,
 ) -> list[Path]:
     """Tours of ``houses`` generated houses (seeds ``seed_base``, +1, ...) from ``split``'s
-    furniture pool, written by `sim.world.write_tour` as ``cache_dir/SPLIT-SEED-FRAMES.mcap``;
-    files already there are reused. ``world``: a `sim.world.WorldConfig` (default one)."""
+    furniture pool, written by `sim.world.write_tour` as ``cache_dir/SPLIT-SEED-FRAMES.mcap``
+    (``-WORLD.mcap``, a hash of ``world``, when it is not the default); files already there are
+    reused. ``world``: a `sim.world.WorldConfig` (default one)."""
+    import hashlib
+
     from sim.world import WorldConfig, write_tour  # the renderer only when tours are written
 
+    world = world or WorldConfig()
+    tag = ""
+    if world != WorldConfig():
+        tag = "-" + hashlib.blake2b(repr(world).encode(), digest_size=4).hexdigest()
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     paths = []
     for k in range(houses):
         seed = seed_base + k
-        path = cache / f"{split}-{seed:05d}-{max_frames if max_frames else 'all'}.mcap"
+        path = cache / f"{split}-{seed:05d}-{max_frames if max_frames else 'all'}{tag}.mcap"
         if not path.is_file():
             log.info("writing %s", path)
             tmp = path.with_suffix(".mcap.tmp")
             report = _TourProgress(progress, f"{split} {seed} tour")
             try:
-                write_tour(seed, tmp, split, world or WorldConfig(), max_frames, report)
+                write_tour(seed, tmp, split, world, max_frames, report)
             except BaseException:
                 tmp.unlink(missing_ok=True)
                 raise

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from service.cli._progress import Progresses
+from service.cli._world import add_world_options, world_config
 from service.settings import DEFAULT_WEIGHTS_DIR
 
 __all__ = ["add_parser", "run"]
@@ -52,6 +53,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default="none",
         help="none | independent:K | drift[:K]: noisy poses build the memory",
     )
+    add_world_options(ev)  # the held-out houses' sensor and camera
     ev.set_defaults(func=run)
     # sub-commands that score other tours than generated houses (``emqa eval real``) are added to
     # these; each sets its own ``func``, and plain ``emqa eval --houses N`` runs `run`
@@ -74,12 +76,13 @@ def run(args: argparse.Namespace) -> int:
         if t is not None and not 0.0 < t < 1.0:
             sys.stderr.write(f"emqa: error: {flag} is a probability in (0, 1), not {t}\n")
             return 2
+    world = world_config(args)
     weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS_DIR
     progress = Progresses()
     with tempfile.TemporaryDirectory(prefix="emqa-eval-") as tmp:
         cache = Path(args.cache) if args.cache else Path(tmp)
         tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
-                           progress=progress)  # fmt: skip
+                           world=world, progress=progress)  # fmt: skip
         result = evaluate(tours, None if args.random_init else weights,
                           random_init=args.random_init, methods=args.methods,
                           config=EvalConfig(pose_noise=str(PoseNoise.parse(args.pose_noise)),

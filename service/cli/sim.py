@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service.cli._progress import Progress
+from service.cli._world import add_world_options, world_config
 
 __all__ = ["add_parser", "run"]
 
@@ -47,6 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     tour.add_argument("--height", type=int, default=240)
     tour.add_argument("--max-frames", type=int, default=None)
     _add_content_options(tour)
+    add_world_options(tour)
     ds = sim.add_parser("dataset", help="write many houses' tours (seeds seed-base, +1, ...)")
     ds.add_argument("--split", choices=("train", "val", "test"), default="train")
     ds.add_argument("--houses", type=int, required=True)
@@ -64,6 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     ds.add_argument("--overwrite", action="store_true")
     _add_content_options(ds)
+    add_world_options(ds)
     pics = sim.add_parser("pictures", help="frames and a ground-truth map with the tour, as PNG")
     pics.add_argument("--seed", type=int, default=1)
     pics.add_argument("--split", choices=("train", "val", "test"), default="train")
@@ -79,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
 def _tour(args: argparse.Namespace) -> int:
     from sim.world import WorldConfig, write_tour
 
-    cfg = WorldConfig(width=args.width, height=args.height)
+    cfg = world_config(args, WorldConfig(width=args.width, height=args.height))
     cfg = _with_content(args, cfg)
     summary = write_tour(
         args.seed, args.out, args.split, cfg, args.max_frames, Progress(f"tour {args.seed}")
@@ -95,9 +98,10 @@ def _dataset(args: argparse.Namespace) -> int:
         sys.stderr.write(f"emqa: error: --model-variety must be in [0, 0.5), not "
                          f"{args.model_variety}\n")  # fmt: skip
         return 2
+    cfg = WorldConfig(width=args.width, height=args.height, model_variety=args.model_variety)
+    cfg = world_config(args, cfg)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = WorldConfig(width=args.width, height=args.height, model_variety=args.model_variety)
     cfg = _with_content(args, cfg)
     for k in range(args.houses):
         seed = args.seed_base + k
