@@ -51,9 +51,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         ctx.start(recover_folder=False)  # a server may be running on the same folder
         ctx.complete_snapshot(args.tour)
-        for q in args.question or []:
-            parse_question(q)
-            ctx.store.record_question(args.tour, q)
+        for q in args.question or []:  # free phrasing: the templates the model answers
+            parsed = parse_question(q)
+            for category in parsed.categories or [None]:
+                ctx.store.record_question(args.tour, parsed.template(category))
         with open(tmp, "wb") as f:
             ctx.export(args.tour, f, max_mask_frames=args.max_mask_frames)
         tmp.replace(out)
