@@ -15,7 +15,7 @@ fields, nested configs as objects)::
       "world": {"categories": "all", "clutter": true},          # shared by every data entry
       "data": [
         {"split": "train", "houses": 24, "seed_base": 0, "max_frames": 1500,
-         "world": {"model_variety": 0.3}},                        # merged over the shared one
+         "world": {"model_variety": 0.3}},          # merged into the shared one, key by key
         {"split": "val", "houses": 1, "seed_base": 500, "max_frames": 1500}
       ],
       "stages": [
@@ -147,7 +147,7 @@ def load_recipe(path: str | Path) -> Recipe:
         where = f"recipe.data[{i}]"
         d = _keys(where, d, {"split", "houses", "seed_base", "max_frames", "world"},
                   {"split", "houses"})  # fmt: skip
-        world = {**shared_world, **_keys(f"{where}.world", d.get("world", {}), _world_fields())}
+        world = _merge(shared_world, _keys(f"{where}.world", d.get("world", {}), _world_fields()))
         mf = d.get("max_frames")
         mf = None if mf is None else _count(f"{where}.max_frames", mf)
         houses = _count(f"{where}.houses", d["houses"])
@@ -173,8 +173,8 @@ def load_recipe(path: str | Path) -> Recipe:
     if "calibrate" in top:
         c = _keys("recipe.calibrate", top["calibrate"],
                   {"split", "houses", "seed_base", "max_frames", "world"})  # fmt: skip
-        world = {**shared_world, **_keys("recipe.calibrate.world", c.get("world", {}),
-                                         _world_fields())}  # fmt: skip
+        world = _merge(shared_world, _keys("recipe.calibrate.world", c.get("world", {}),
+                                           _world_fields()))  # fmt: skip
         cal = CalibrateSpec(_split("recipe.calibrate", c.get("split", "val")),
                             _count("recipe.calibrate.houses", c.get("houses", 12)),
                             _count("recipe.calibrate.seed_base", c.get("seed_base", 500), 0),
@@ -188,6 +188,14 @@ def load_recipe(path: str | Path) -> Recipe:
         raise RecipeError(f"recipe.feat_upsample must be 1, 2 or 4, not {fu!r}")
     return Recipe(str(top.get("name", path.stem)), tuple(data), tuple(stages), cal,
                   str(top.get("pose_noise", "none")), fu, text)  # fmt: skip
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` merged into ``base``, nested objects key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _world_fields() -> set[str]:

@@ -86,3 +86,23 @@ def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_p
     other = load_recipe(_write(tmp_path, {**_tiny(), "name": "other"}))
     with pytest.raises(RecipeError, match="made by another recipe"):
         run_recipe(other, out, work, said.append)
+
+
+def test_the_recipes_in_the_repo_load_and_merge_their_worlds() -> None:
+    """test that every recipe under lab/recipes/ passes the checks, and that a data block's
+    world is merged into the shared one key by key (the shared sensor kept beside a block's
+    camera)."""
+    from pathlib import Path
+
+    import lab
+    from lab.recipe import world_config
+
+    paths = sorted((Path(lab.__file__).parent / "recipes").glob("*.json"))
+    assert paths
+    for path in paths:
+        recipe = load_recipe(path)
+        for spec in recipe.data:
+            cfg = world_config(spec.world)
+            assert cfg.sensor == world_config(recipe.data[-1].world).sensor
+    robot = world_config(load_recipe(paths[0]).data[1].world)
+    assert robot.tour.camera.height_m == (0.3, 1.0) and robot.sensor.depth_noise
