@@ -34,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--up",
         choices=("z", "y", "-y", "auto"),
         default="z",
-        help="the world's up axis (auto: from the cameras' mean down direction)",
+        help="the world's up axis (auto: the floor in the depth, chosen and checked by "
+        "accelerometer.txt and the cameras; exit 2 naming the candidates when unsure)",
     )
     mc = imp.add_parser("mcap", help="another tool's MCAP (Foxglove schemas, ROS 2) as a tour, "
                         "read and checked as the ingest does")  # fmt: skip
@@ -43,7 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     for opt in ("color-topic", "depth-topic", "calibration-topic", "pose-topic", "camera-frame"):
         mc.add_argument(f"--{opt}", default=None, help="as the ingest's query parameter")
     mc.add_argument("--up", choices=("z", "y", "-y", "auto"), default="z",
-                    help="the world's up axis (auto: cameras and the floor plane)")  # fmt: skip
+                    help="the world's up axis (auto: the floor in the depth, checked by the "
+                    "cameras; exit 2 naming the candidates when unsure)")  # fmt: skip
     mc.add_argument("--max-dt", type=float, default=0.02, help="colour-depth association, s")
     mc.add_argument(
         "--max-pose-gap",
@@ -83,7 +85,7 @@ def _tum(args: argparse.Namespace) -> int:
 
 def _mcap(args: argparse.Namespace) -> int:
     """Another tool's MCAP recording, read as the ingest reads it, written as our own tour."""
-    from storage.exceptions import InvalidTour
+    from storage.exceptions import InvalidTour, UpNotFound
     from storage.sources import SourceOptions, Up
     from storage.tourfile import ColorFormat, TourWriter, read_frames
     from storage.tours import scan_part
@@ -106,6 +108,9 @@ def _mcap(args: argparse.Namespace) -> int:
                 w.write_frame(frame)
                 progress(i + 1, len(scan.stamps_ns))
         tmp.replace(out)
+    except UpNotFound as e:  # the up axis cannot be settled: bad input, say --up
+        sys.stderr.write(f"emqa: error: {src}: {e.reason} (give --up z, y or -y)\n")
+        return 2
     except InvalidTour as e:
         sys.stderr.write(f"emqa: error: {src}: {e.reason}\n")
         return 1

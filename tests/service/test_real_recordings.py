@@ -137,12 +137,14 @@ def test_a_real_recording_without_a_floor_is_refused_over_http(floorless, tmp_pa
 
 
 def test_the_cli_exits_2_on_a_real_recording_without_a_floor(floorless, tmp_path, capsys):
-    """test that `emqa import tum ... --up auto` exits 2 with the reason and writes nothing."""
+    """test that `emqa import tum|mcap ... --up auto` exit 2 with the reason, writing nothing."""
     from service.cli import main
 
     out = tmp_path / "x.mcap"
     argv = ["import", "tum", str(floorless[1]), "--camera", "fr3", "--every", "1", "--up", "auto",
             "--out", str(out)]  # fmt: skip
     assert main(argv) == 2
+    assert "up=auto: no floor found" in capsys.readouterr().err
+    assert main(["import", "mcap", str(floorless[0]), "--up", "auto", "--out", str(out)]) == 2
     assert "up=auto: no floor found" in capsys.readouterr().err
     assert not out.exists()
