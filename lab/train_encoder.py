@@ -31,20 +31,22 @@ def _seg_iou(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
 
 def _eval_encoder(model: RGBDEncoder, house: HouseData, n: int = 48) -> dict[str, float]:
     model.eval()
+    dev = next(model.parameters()).device
     idx = np.linspace(0, len(house) - 1, n).astype(int)
     preds = []
-    with torch.no_grad(), _autocast():
+    with torch.no_grad(), _autocast(dev):
         for lo in range(0, n, 8):
             rgb, depth = house.tensors(idx[lo : lo + 8], model.config.height_input)
-            preds.append(model(rgb, depth)[0].float().argmax(1).numpy())
+            logits = model(rgb.to(dev), depth.to(dev))[0]
+            preds.append(logits.float().argmax(1).cpu().numpy())
     model.train()
     return _seg_iou(np.concatenate(preds), house.labels[idx])
 
 
-def _class_weights(labels: np.ndarray, max_weight: float = 4.0) -> torch.Tensor:
-    """(NUM_CLASSES,) CE weights: void 1, a class (void frequency / its frequency) ** 0.25, at
+def _class_weights(labels: np.ndarray, num_classes: int, max_weight: float = 4.0) -> torch.Tensor:
+    """(num_classes,) CE weights: void 1, a class (void frequency / its frequency) ** 0.25, at
     most ``max_weight`` (classes absent from ``labels`` get the most)."""
-    freq = np.bincount(labels.reshape(-1), minlength=NUM_CLASSES).astype(np.float64)
+    freq = np.bincount(labels.reshape(-1), minlength=num_classes).astype(np.float64)
     w = (freq[0] / np.maximum(freq, 1.0)) ** 0.25
     return torch.tensor(np.clip(w, 1.0, max_weight), dtype=torch.float32)
 
@@ -93,12 +95,16 @@ def train_encoder(
     recolour: float = 0.0,
     height_input: bool = False,
     init: Path | None = None,
+    device: torch.device | str = "cpu",
 ) -> dict:
     """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows);
     ``recolour``: `recolour_categories`' probability (the shipped encoder: 0.5);
     ``height_input``: `EncoderConfig.height_input` (on in the shipped encoder); ``init``: an
     encoder checkpoint to start from (a fine-tune: its configuration, ``height_input``
-    included, and its weights), else a new network."""
+    included, and its weights), else a new network. ``device``: where the network trains
+    (the frames are read, cropped and recoloured on the CPU, then moved there in one copy a
+    batch); the checkpoint is written from CPU copies as on the CPU."""
+    device = torch.device(device)
     st = _Stage("encoder", out, minutes, say)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -115,6 +121,7 @@ def train_encoder(
             input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input
         )
         model = RGBDEncoder(cfg).train()
+    model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     mods = {"model": model, "opt": opt}
     st.resume(mods)
@@ -124,7 +131,7 @@ def train_encoder(
     while not st.done():
         house = next(houses)
         if weight is None:
-            weight = _class_weights(house.labels)
+            weight = _class_weights(house.labels, model.config.num_classes)
         for _ in range(30):
             idx = rng.choice(len(house), min(batch, len(house)), replace=False)  # short tours
             rgb, depth = house.tensors(idx, height_input)
@@ -143,13 +150,14 @@ def train_encoder(
             frac = min(st.elapsed_s / st.budget_s, 1.0)  # cosine decay over the budget
             for g in opt.param_groups:
                 g["lr"] = lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+            rgb, depth, labels = rgb.to(device), depth.to(device), labels.to(device)
             if input_scale != 1.0:  # the loss at the network's size: 4x fewer pixels
                 rgb, depth = model.scale_input(rgb, depth)
                 labels = F.interpolate(labels[:, None].float(), size=rgb.shape[-2:],
                                        mode="nearest")[:, 0].long()  # fmt: skip
-            with _autocast():
+            with _autocast(device):
                 logits = model.forward_scaled(rgb, depth)[0]
-            loss = F.cross_entropy(logits.float(), labels, weight=weight)
+            loss = F.cross_entropy(logits.float(), labels, weight=weight.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -170,4 +178,5 @@ def train_encoder(
         "height_input": height_input,
         "lr": lr,
         "init": None if init is None else str(init),
+        "device": str(device),
     }
