@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from models.question import QuestionType
-from sim.questions import SEEN_FRACTION
+from storage.conventions import SEEN_FRACTION
 
 __all__ = ["DILATE_CELLS", "MIN_INSTANCE_CELLS", "instance_times", "timing_penalty"]
 

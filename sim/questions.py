@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from storage.conventions import CATEGORIES
+from storage.conventions import CATEGORIES, SEEN_FRACTION
 
 __all__ = [
     "SEEN_FRACTION",
@@ -30,7 +30,6 @@ __all__ = [
     "topdown_answer_mask",
 ]
 
-SEEN_FRACTION = 0.10
 MAX_SPATIAL_INSTANCES = 5
 
 

@@ -41,6 +41,7 @@ __all__ = [
     "PAPER_NUM_CLASSES",
     "ROOMS",
     "ROOM_SYNONYMS",
+    "SEEN_FRACTION",
     "SYNONYMS",
     "VOID",
     "CategorySet",
@@ -271,3 +272,9 @@ def backproject(depth_m: np.ndarray, intr: Intrinsics, c2w: np.ndarray) -> np.nd
 def map_to_image(grid: np.ndarray) -> np.ndarray:
     """A (rows, cols, ...) map as an image with world +y up (rows flipped)."""
     return np.ascontiguousarray(grid[::-1])
+
+
+# an instance is seen in a frame (or a time bin of the memory) when more than this share of its
+# cells is observed there: the questions' ground truth (`sim.questions`) and the answers'
+# sightings (`models.instances`) count alike
+SEEN_FRACTION = 0.10
