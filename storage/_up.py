@@ -89,13 +89,13 @@ class UpConfig:
 class DepthEvidence:
     """World points and their surface normals from a sample of a recording's frames.
 
-    Frames are offered one by one (``add``); at most ``cfg.max_frames`` are kept, a uniform
+    Frames are offered one by one (``offer``); at most ``cfg.max_frames`` are kept, a uniform
     sample of all offered (reservoir sampling, seeded), so a long recording costs no more.
     """
 
     cfg: UpConfig = field(default_factory=UpConfig)
-    frames_seen: int = 0
-    _samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    frames_seen: int = field(default=0, init=False)
+    _samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.cfg.seed)
