@@ -25,6 +25,7 @@ __all__ = [
     "Orthophoto",
     "build_orthophoto",
     "height_image",
+    "inside_polygon",
     "polygon_mask",
     "prism_pixels",
     "project_prism",
@@ -114,18 +115,32 @@ def height_image(
     return map_to_image(ramp)
 
 
+def inside_polygon(x: np.ndarray, y: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Bool of the shape of ``x``: the points strictly inside ``poly`` (N, 2) (even-odd rule;
+    a point on an edge may fall either way)."""
+    inside = np.zeros(np.shape(x), bool)
+    for (x0, y0), (x1, y1) in zip(poly, np.roll(poly, -1, 0), strict=True):
+        crosses = (y0 > y) != (y1 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            at = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+        inside ^= crosses & (x < at)
+    return inside
+
+
 def polygon_mask(polygons_xy: Iterable[np.ndarray], geom: MapGeometry) -> np.ndarray:
     """(rows, cols) bool: the cells of ``geom`` whose centre lies inside any of the polygons
     (each (N, 2) world x, y metres)."""
-    mask = np.zeros((geom.rows, geom.cols), np.uint8)
+    mask = np.zeros((geom.rows, geom.cols), bool)
     for poly in polygons_xy:
         p = np.asarray(poly, np.float64)
-        # cell centres at integers: col = (x - origin_x) / cell_m - 0.5; cv2 fills pixel centres
-        pix = np.stack([(p[:, 0] - geom.origin_x) / geom.cell_m - 0.5,
-                        (p[:, 1] - geom.origin_y) / geom.cell_m - 0.5], 1)  # fmt: skip
-        shift = 8
-        cv2.fillPoly(mask, [np.round(pix * (1 << shift)).astype(np.int32)], 1, cv2.LINE_8, shift)
-    return mask.astype(bool)
+        row, col = geom.cells_of(p[:, 0], p[:, 1])  # the polygon's bounding cells
+        r0, c0 = max(int(row.min()), 0), max(int(col.min()), 0)
+        r1, c1 = min(int(row.max()) + 1, geom.rows), min(int(col.max()) + 1, geom.cols)
+        if r0 >= r1 or c0 >= c1:
+            continue
+        x, y = geom.cell_centre(*np.meshgrid(np.arange(r0, r1), np.arange(c0, c1), indexing="ij"))
+        mask[r0:r1, c0:c1] |= inside_polygon(x, y, p)
+    return mask
 
 
 def prism_pixels(

@@ -24,7 +24,7 @@ from lab.real import CheckSequence, tour_frames
 from service.render import PALETTE, semantic_map_png
 from storage.conventions import CATEGORIES, category_id
 
-__all__ = ["PICTURE_QUESTION", "Pictures"]
+__all__ = ["PICTURE_QUESTION", "Pictures", "write_small_png"]
 
 # the question each sequence's pictures show, and the labelled frame (its index) they use
 PICTURE_QUESTION = {"tum_fr1_rpy_every3": ("table", 24), "fr3_cabinet": ("drawers", 20)}
@@ -55,6 +55,15 @@ def _outline(img: np.ndarray, seq: CheckSequence, o: Orthophoto, top: int = 0) -
         colour = tuple(int(c) for c in PALETTE[category_id(ins.category)])
         cv2.polylines(img, [np.round(pix).astype(np.int32)], True, (255, 255, 255), 3)
         cv2.polylines(img, [np.round(pix).astype(np.int32)], True, colour, 1)
+
+
+def _bbox(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
+    """(r0, r1, c0, c1): the rows and columns of ``mask``'s true cells, ``margin`` wider."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if not len(rows):
+        return 0, mask.shape[0], 0, mask.shape[1]
+    return (max(0, rows[0] - margin), min(mask.shape[0], rows[-1] + 1 + margin),
+            max(0, cols[0] - margin), min(mask.shape[1], cols[-1] + 1 + margin))  # fmt: skip
 
 
 def _legend(img: np.ndarray, classes: np.ndarray, seq: CheckSequence) -> np.ndarray:
@@ -117,7 +126,10 @@ class Pictures:
                                                             legend=False), np.uint8),
                              cv2.IMREAD_COLOR)[..., ::-1].copy()  # fmt: skip
         _outline(right, seq, ortho)
-        right = _legend(right, classes[observed.astype(bool)], seq)
+        seen = observed.astype(bool)
+        r0, r1, c0, c1 = _bbox(seen[::-1] | answer[::-1], margin=10)  # north up, as the images
+        left = left[r0:r1, c0:c1]
+        right = _legend(right[r0:r1, c0:c1], classes[seen], seq)
         h = max(left.shape[0], right.shape[0])
         canvas = np.full((h + 13, left.shape[1] + 4 + right.shape[1], 3), 255, np.uint8)
         canvas[: left.shape[0], : left.shape[1]] = left
@@ -127,4 +139,14 @@ class Pictures:
     def write(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for name, img in self._images.items():
-            cv2.imwrite(str(self.out_dir / name), img[..., ::-1])
+            write_small_png(self.out_dir / name, img)
+
+
+def write_small_png(path: Path, rgb: np.ndarray, colours: int = 64) -> None:
+    """``rgb`` (H, W, 3) as a PNG of at most ``colours`` colours (k-means), for the docs."""
+    z = rgb.reshape(-1, 3).astype(np.float32)
+    crit = (cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
+    cv2.setRNGSeed(0)
+    _, labels, centres = cv2.kmeans(z, colours, None, crit, 1, cv2.KMEANS_PP_CENTERS)
+    q = centres.round().astype(np.uint8)[labels[:, 0]].reshape(rgb.shape)
+    cv2.imwrite(str(path), q[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])

@@ -57,7 +57,7 @@ def draw_polygons(img: np.ndarray, ortho: Orthophoto, seq: CheckSequence, scale:
         pix = np.c_[(p[:, 0] - g.origin_x) / g.cell_m * scale,
                     h - (p[:, 1] - g.origin_y) / g.cell_m * scale]  # fmt: skip
         colour = COLOURS[ins.category]
-        cv2.polylines(out, [np.round(pix).astype(np.int32)], True, colour, max(1, scale // 2))
+        cv2.polylines(out, [np.round(pix).astype(np.int32)], True, colour, scale)
         cv2.putText(out, str(ins.id), tuple(np.round(pix.mean(0)).astype(int)),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.2 * scale, colour, 1)  # fmt: skip
     return out
