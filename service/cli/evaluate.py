@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from service.cli import eval_real
 from service.cli._progress import Progresses
 from service.cli._world import add_world_options, world_config
 from service.settings import DEFAULT_WEIGHTS_DIR
@@ -57,7 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     ev.set_defaults(func=run)
     # sub-commands that score other tours than generated houses (``emqa eval real``) are added to
     # these; each sets its own ``func``, and plain ``emqa eval --houses N`` runs `run`
-    ev.add_subparsers(dest="source", required=False, metavar="SOURCE")
+    sources = ev.add_subparsers(dest="source", required=False, metavar="SOURCE")
+    eval_real.add_parser(sources)
     return ev
 
 

@@ -17,8 +17,8 @@ from lab.real import (
     ego_mask,
     import_options,
     load_sequence,
-    main,
 )
+from service.cli import main
 from storage.conventions import MapGeometry
 from storage.tourfile import read_frames
 from storage.tum import import_tum
@@ -99,17 +99,20 @@ def test_unknown_sequence_is_named() -> None:
 
 
 def test_missing_real_folder_exits_2(tmp_path: Path, capsys) -> None:
-    """test that a missing --real-dir exits 2 with a sentence naming it"""
-    assert main(["--real-dir", str(tmp_path / "nowhere")]) == 2
+    """test that emqa eval real with a missing --real-dir or an unknown --sequence exits 2 with
+    a sentence naming it"""
+    assert main(["eval", "real", "--real-dir", str(tmp_path / "nowhere")]) == 2
     assert "nowhere is missing" in capsys.readouterr().err
+    assert main(["eval", "real", "--real-dir", str(tmp_path), "--sequence", "fr2_desk"]) == 2
+    assert "'fr2_desk'" in capsys.readouterr().err
 
 
 @needs_real
 def test_eval_real_on_fr3_cabinet(tmp_path: Path, capsys) -> None:
-    """test that eval real on fr3_cabinet imports, ingests, asks and prints the table, and
+    """test that emqa eval real on fr3_cabinet imports, ingests, asks and prints the table, and
     writes the same figures as JSON"""
     out = tmp_path / "real.json"
-    assert main(["--sequence", "fr3_cabinet", "--json", str(out)]) == 0
+    assert main(["eval", "real", "--sequence", "fr3_cabinet", "--json", str(out)]) == 0
     table = capsys.readouterr().out
     assert "| fr3_cabinet | where did you see the drawers? |" in table
     assert "| **mean** |" in table
