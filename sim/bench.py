@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import time
@@ -23,9 +24,13 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def bench_render(seeds: list[int], frames: int = 300, width: int = 320, height: int = 240) -> dict:
-    """Frames/s of ``Renderer.render`` along each house's tour (scene upload not counted)."""
-    cfg = WorldConfig(width=width, height=height)
+def bench_render(
+    seeds: list[int], frames: int = 300, width: int = 320, height: int = 240,
+    config: WorldConfig | None = None,
+) -> dict:  # fmt: skip
+    """Frames/s of ``Renderer.render`` along each house's tour (scene upload not counted), in
+    worlds of ``config`` (default: the default world) at ``width`` x ``height``."""
+    cfg = dataclasses.replace(config or WorldConfig(), width=width, height=height)
     houses = []
     for seed in seeds:
         t0 = time.perf_counter()
@@ -47,6 +52,7 @@ def bench_render(seeds: list[int], frames: int = 300, width: int = 320, height: 
                 "rooms": len(world.house.rooms),
                 "area_m2": round(world.house.area_m2, 1),
                 "pieces": len(world.placements),
+                "clutter": len(world.clutter),
                 "triangles": sum(o.mesh.triangles for o in world.objects),
                 "plan_s": round(plan_s, 2),
                 "upload_s": round(upload_s, 2),

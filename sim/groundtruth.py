@@ -2,6 +2,9 @@
 
 - The top-down instance map is the orthographic projection of the labelled scene from above at
   ``cell_m`` cells: the top surface of each cell wins (rendered by ``Renderer.render_topdown``).
+  Clutter (``sim.extras``: cups, books, ... on tables) is void, instance 0, as walls are, so the
+  cells under a cup on a table are void; a piece of one of the world's categories standing on a
+  host (a laptop on a desk) labels the cells under it with its own category.
 - A step's observed cells are the cells hit by its depth pixels, projected with its pose; points
   more than 0.5 m above the camera (ceiling) are dropped, as in SMNet.
 """
