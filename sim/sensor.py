@@ -164,8 +164,8 @@ def _blobs(shape: tuple[int, int], rng: np.random.Generator, cell_px: int) -> np
 def edge_holes(
     depth_m: np.ndarray, cfg: SensorConfig, scale: float, rng: np.random.Generator
 ) -> np.ndarray:
-    """(H, W) bool: pixels lost on the far side of depth discontinuities, a ragged band up to
-    ``edge_hole_px`` (sensor pixels, times ``scale`` = render focal / sensor focal) wide."""
+    """(H, W) bool: pixels lost on the far side of depth discontinuities, a ragged band 0 to 1.5
+    ``edge_hole_px`` wide (sensor pixels, times ``scale`` = render focal / sensor focal)."""
     d = depth_m
     valid = d > 0
     far = np.zeros(d.shape, bool)
@@ -186,7 +186,7 @@ def edge_holes(
     k = 2 * int(math.ceil(width)) + 1
     near = cv2.erode(np.where(valid, d, 1e6).astype(np.float32), np.ones((k, k), np.uint8))
     reach = width * 1.5 * _blobs(d.shape, rng, 4)  # ragged: 0 to 1.5 widths, some kept
-    return valid & (dist < reach) & (d > near * (1 + cfg.edge_jump))
+    return valid & (dist + 1.0 <= reach) & (d > near * (1 + cfg.edge_jump))  # 1: the jump
 
 
 def shadow_holes(depth_m: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:

@@ -28,7 +28,8 @@ def add_world_options(p: argparse.ArgumentParser) -> None:
                        ("pitch", "pitch, degrees down"), ("roll", "roll, degrees")):  # fmt: skip
         p.add_argument(f"--camera-{name}", default=None, metavar="X[,Y]",
                        help=f"the camera's {what}: one value or a range LOW,HIGH (each tour "
-                       "draws from it; default: the motion's)")  # fmt: skip
+                       "draws from it; default: the motion's; a negative one as "
+                       f"--camera-{name}=-X,Y)")  # fmt: skip
 
 
 def world_config(args: argparse.Namespace, base: Any = None) -> Any:
