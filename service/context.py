@@ -44,8 +44,7 @@ from service.schemas import (
     TourPage,
 )
 from service.settings import Settings
-from storage._durable import commit, temp_path
-from storage._faults import crash_point
+from storage import commit, crash_point, temp_path
 from storage.recovery import recover
 from storage.sources import SourceOptions
 from storage.tours import TourRecord, TourStore, scan_part

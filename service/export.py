@@ -30,8 +30,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from storage._foxglove import file_descriptor_set
-from storage._mcapstream import iter_records
+from storage import file_descriptor_set, iter_records
 from storage.conventions import MapGeometry
 from storage.topics import CAMERA_FRAME, WORLD_FRAME
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 from models.memory import SceneMemory
 from service.engine import MemoryEngine
-from storage._faults import crash_point
+from storage import crash_point
 from storage.conventions import MapGeometry
 from storage.exceptions import TourNotFound
 from storage.memories import LRUCache, MemoryStore

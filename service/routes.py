@@ -31,7 +31,7 @@ from service.schemas import (
 )
 from service.tum_upload import ZIP_TYPES, import_zip
 from service.uploads import receive_chunk, upload_state
-from storage._durable import temp_path
+from storage import temp_path
 from storage.exceptions import InvalidTour
 from storage.sources import SOURCE_PARAMETERS, SourceOptions
 from storage.tours import TOUR_ID_PATTERN

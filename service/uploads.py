@@ -20,8 +20,7 @@ from starlette.requests import Request
 
 from service._upload import body_chunks
 from service.errors import BadHeader, UploadConflict
-from storage._durable import fsync_dir
-from storage._faults import crash_point
+from storage import crash_point, fsync_dir
 from storage.exceptions import PartTooLarge
 
 __all__ = ["UploadState", "receive_chunk", "upload_state"]

@@ -2,7 +2,7 @@
 random times; after a restart every acknowledged part is there byte for byte, no temporary
 file is left, and resuming completes the tour with the memory of an uninterrupted ingest.
 
-A kill point is a step of ``storage._faults.STEPS`` and its N-th occurrence (the server is
+A kill point is a step of ``storage.CRASH_STEPS`` and its N-th occurrence (the server is
 started with ``EMQA_CRASH_AT`` in its environment and SIGKILLs itself there), or a SIGKILL
 sent from outside after a random delay. Parts go up as one POST each, or (``patch``) as
 resumable uploads in three chunks.
@@ -26,7 +26,7 @@ from safetensors import safe_open
 
 from service._local_server import Server, repo_env
 from service.reliability._tour import Parts, sha256_bytes
-from storage._faults import ENV
+from storage import CRASH_ENV
 
 __all__ = ["KillPoint", "kill_points", "run_crash"]
 
@@ -53,14 +53,14 @@ def kill_points(n_parts: int, quick: bool, random_kills: int, ref_s: float,
                 seed: int = 0) -> list[KillPoint]:  # fmt: skip
     """Every step at occurrences 1..n_parts (quick: a few chosen ones), plus random kills
     within the reference ingest's duration ``ref_s``; uploads alternate POST and PATCH."""
-    from storage._faults import STEPS
+    from storage import CRASH_STEPS
 
     rng = random.Random(seed)
     if quick:
         # (each part:* step also crashes a subprocess in tests/storage/test_recovery.py)
         chosen = [("part:indexed", 2), ("upload:chunk-written", 2), ("memory:saved", 3)]
     else:
-        chosen = [(s, k) for s in STEPS for k in range(1, n_parts + 1) if k <= 3]
+        chosen = [(s, k) for s in CRASH_STEPS for k in range(1, n_parts + 1) if k <= 3]
     points = [KillPoint(s, k, _STEP_MODES.get(s, "patch" if i % 3 == 2 else "post"))
               for i, (s, k) in enumerate(chosen)]  # fmt: skip
     for i in range(random_kills):
@@ -165,7 +165,7 @@ def run_point(work: Path, parts: Parts, point: KillPoint, ref_sha: str, n: int =
     """One kill point: crash, restart, check, resume, compare. Returns its figures."""
     data = work / f"data-{n:03d}"
     log = work / f"{data.name}.log"
-    env = repo_env(**({ENV: f"{point.step}@{point.nth}"} if point.step else {}))
+    env = repo_env(**({CRASH_ENV: f"{point.step}@{point.nth}"} if point.step else {}))
     server = Server(_server_args(data), log, env=env)
     acked: list[dict] = []
     total = sum(parts.frames)

@@ -23,7 +23,7 @@ from mcap.opcode import Opcode
 from mcap.records import Message
 
 from service._local_server import repo_env
-from storage._mcapstream import iter_records
+from storage import iter_records
 from storage.exceptions import InvalidTour
 
 __all__ = ["bit_flips", "bombs", "run_files", "truncations"]

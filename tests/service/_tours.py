@@ -12,7 +12,7 @@ from mcap.writer import Writer
 
 from sim.house import HouseConfig
 from sim.world import WorldConfig, write_tour
-from storage._mcapstream import iter_records
+from storage import iter_records
 from storage.conventions import MapGeometry
 from storage.tourfile import Encoding, TourWriter, read_frames, read_ground_truth
 

@@ -10,7 +10,7 @@ import pytest
 
 from service.reliability._tour import Parts, make_parts
 from service.settings import DEFAULT_WEIGHTS_DIR
-from storage._faults import ENV, crash_point
+from storage import CRASH_ENV, crash_point
 
 
 @pytest.fixture(scope="module")
@@ -20,11 +20,11 @@ def parts(tmp_path_factory: pytest.TempPathFactory) -> Parts:
 
 def test_crash_points_fire_only_when_the_environment_names_them(monkeypatch):
     """test that a crash point is inert unless EMQA_CRASH_AT names that step (and count)."""
-    monkeypatch.delenv(ENV, raising=False)
+    monkeypatch.delenv(CRASH_ENV, raising=False)
     crash_point("part:fsynced")
-    monkeypatch.setenv(ENV, "part:renamed")
+    monkeypatch.setenv(CRASH_ENV, "part:renamed")
     crash_point("part:fsynced")
-    monkeypatch.setenv(ENV, "part:fsynced@1000000")
+    monkeypatch.setenv(CRASH_ENV, "part:fsynced@1000000")
     crash_point("part:fsynced")  # the first of a million hits: still alive
 
 
