@@ -52,7 +52,7 @@ class _Stage:
     def resume(self, modules: dict[str, torch.nn.Module | torch.optim.Optimizer]) -> None:
         if not self.state_path.exists():
             return
-        st = torch.load(self.state_path, weights_only=True)
+        st = torch.load(self.state_path, weights_only=True, map_location="cpu")  # any device's
         for k, m in modules.items():
             if isinstance(m, torch.optim.Optimizer):
                 fresh = m.state_dict()
@@ -175,7 +175,10 @@ def _house_bytes(house: HouseData) -> int:
     )
 
 
-def _autocast() -> torch.autocast:
+def _autocast(device: torch.device | None = None) -> torch.autocast:
     """bf16 where the CPU computes it natively (the shipped runs: AMX); fp32 elsewhere, where
-    emulated bf16 is several times slower (`models.pipeline.native_bf16`)."""
+    emulated bf16 is several times slower (`models.pipeline.native_bf16`). On a CUDA
+    ``device``: bf16 (its tensor cores; no loss scaling needed, unlike fp16)."""
+    if device is not None and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16())

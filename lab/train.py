@@ -43,6 +43,7 @@ from lab.train_egobuffer import train_egobuffer
 from lab.train_encoder import train_encoder
 from lab.train_memory import train_context, train_height, train_memory
 from lab.train_qa import train_qa
+from models.device import resolve_device
 from models.encoder import RGBDEncoder
 
 __all__ = ["STAGES", "train"]
@@ -81,6 +82,7 @@ def train(
     feat_upsample: int | None = None,
     encoder_init: str | Path | None = None,
     encoder_lr: float = 2e-3,
+    device: str = "cpu",
 ) -> dict:
     """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
     ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
@@ -90,7 +92,11 @@ def train(
     ``feat_upsample`` (None: the encoder's own, 2 for a new one): the encoder's features are
     projected at this many times the network's resolution (4: the frame's full 320x240),
     written into ``encoder.safetensors``'s config before the later stages (the encoder's
-    weights do not depend on it; the memory and the heads do, so retrain them)."""
+    weights do not depend on it; the memory and the heads do, so retrain them).
+    ``device`` (`models.device.resolve_device`'s forms): where the encoder stage trains; the
+    other stages train on the CPU (said when it is another device), their checkpoints the same
+    wherever they were made."""
+    dev = resolve_device(device)
     data, out = Path(data), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.json"
@@ -124,7 +130,9 @@ def train(
         if stage == "encoder":
             init = None if encoder_init is None else Path(encoder_init)
             extra = {"recolour": encoder_recolour, "height_input": encoder_height,
-                     "lr": encoder_lr, "init": init}  # fmt: skip
+                     "lr": encoder_lr, "init": init, "device": dev}  # fmt: skip
+        elif dev.type != "cpu":
+            say(f"{stage}: on the CPU (only the encoder stage trains on {dev})")
         result = fns[stage](data, out, minutes[stage], say, **extra)
         if stage != "encoder":
             result["pose_noise"] = pose_noise
