@@ -43,10 +43,10 @@ def _eval_encoder(model: RGBDEncoder, house: HouseData, n: int = 48) -> dict[str
     return _seg_iou(np.concatenate(preds), house.labels[idx])
 
 
-def _class_weights(labels: np.ndarray, max_weight: float = 4.0) -> torch.Tensor:
-    """(NUM_CLASSES,) CE weights: void 1, a class (void frequency / its frequency) ** 0.25, at
+def _class_weights(labels: np.ndarray, num_classes: int, max_weight: float = 4.0) -> torch.Tensor:
+    """(num_classes,) CE weights: void 1, a class (void frequency / its frequency) ** 0.25, at
     most ``max_weight`` (classes absent from ``labels`` get the most)."""
-    freq = np.bincount(labels.reshape(-1), minlength=NUM_CLASSES).astype(np.float64)
+    freq = np.bincount(labels.reshape(-1), minlength=num_classes).astype(np.float64)
     w = (freq[0] / np.maximum(freq, 1.0)) ** 0.25
     return torch.tensor(np.clip(w, 1.0, max_weight), dtype=torch.float32)
 
@@ -131,7 +131,7 @@ def train_encoder(
     while not st.done():
         house = next(houses)
         if weight is None:
-            weight = _class_weights(house.labels)
+            weight = _class_weights(house.labels, model.config.num_classes)
         for _ in range(30):
             idx = rng.choice(len(house), min(batch, len(house)), replace=False)  # short tours
             rgb, depth = house.tensors(idx, height_input)
