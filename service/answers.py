@@ -42,6 +42,7 @@ if TYPE_CHECKING:
     from service.context import ServiceContext
 
 __all__ = [
+    "MAX_OBJECTS",
     "AnswerQueue",
     "CategoryNotInModel",
     "Region",
@@ -216,6 +217,9 @@ def regions(mask: np.ndarray, geom: MapGeometry, min_cells: int, limit: int) -> 
 
 
 # -- the kinds of answers ---------------------------------------------------------------------
+MAX_OBJECTS = 8  # objects in one question: each is one more answer of the model
+
+
 class RoomsNotSupported(QuestionError):
     def __init__(self, text: str) -> None:
         super().__init__(
@@ -251,6 +255,11 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
     parsed = parse_question(req.question)
     if parsed.kind in (QuestionKind.ROOM_OF, QuestionKind.ROOM_CONTENTS) or parsed.room:
         raise RoomsNotSupported(req.question)
+    if len(parsed.categories) > MAX_OBJECTS:
+        raise QuestionError(
+            f"{req.question!r} asks about {len(parsed.categories)} objects; at most "
+            f"{MAX_OBJECTS} in one question", reason="too_many_objects",
+        )  # fmt: skip
     known = ctx.engine.pipeline.categories
     for cat in parsed.categories:
         if cat not in known:

@@ -124,6 +124,12 @@ def test_several_objects_get_one_answer_each(client, ready):
         ("which room is the bed in?", "rooms_not_supported", "room questions are not supported"),
         ("what is in the kitchen?", "rooms_not_supported", "room questions are not supported"),
         ("where is the sink in the bathroom?", "rooms_not_supported", "not supported yet"),
+        (
+            "where are the bed, the sofa, the chair, the table, the lamp, the tv, the rug, the "
+            "clock and the bin?",
+            "too_many_objects",
+            "at most 8 in one question",
+        ),
     ],
 )
 def test_questions_outside_the_forms_get_a_422_saying_why(client, ready, question, reason, says):
