@@ -251,6 +251,8 @@ def ambient_occlusion(depth_m: np.ndarray, intr: Intrinsics, radius_m: float) ->
     n = np.cross(np.gradient(pts, axis=1), np.gradient(pts, axis=0))
     n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-9
     n *= -np.sign((n * pts).sum(-1, keepdims=True) + 1e-12)  # toward the camera
+    px, py, pz = cv2.split(pts)  # planar (h2, w2) each: fast element-wise work below
+    nx, ny, nz = cv2.split(np.ascontiguousarray(n, np.float32))
     r_px = np.clip(radius_m * fx / np.maximum(d, 1e-3), 1.0, 16.0)
     occ = np.zeros((h2, w2), np.float32)
     for k in range(8):
@@ -259,11 +261,12 @@ def ambient_occlusion(depth_m: np.ndarray, intr: Intrinsics, radius_m: float) ->
             mu = us + np.float32(s * math.cos(a)) * r_px
             mv = vs + np.float32(s * math.sin(a)) * r_px
             q = cv2.remap(pts, mu, mv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-            v = q - pts
-            dist = np.linalg.norm(v, axis=-1) + 1e-6
-            cos = (v * n).sum(-1) / dist
+            qx, qy, qz = cv2.split(q)
+            vx, vy, vz = qx - px, qy - py, qz - pz
+            dist = np.sqrt(vx * vx + vy * vy + vz * vz) + 1e-6
+            cos = (vx * nx + vy * ny + vz * nz) / dist
             fade = np.clip(2.0 - dist / radius_m, 0.0, 1.0)
-            occ += np.where(q[..., 2] > 0, np.maximum(cos - 0.1, 0.0) * fade, 0.0)
+            occ += np.where(qz > 0, np.maximum(cos - 0.1, 0.0) * fade, 0.0)
     occ = np.where(d > 0, occ / 16.0, 0.0).astype(np.float32)
     return cv2.resize(occ, (w, h), interpolation=cv2.INTER_LINEAR)
 
