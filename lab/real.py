@@ -216,6 +216,18 @@ class QuestionResult:
 class RealReport:
     model: str
     results: tuple[QuestionResult, ...]
+    map_counts: dict[str, np.ndarray]  # category -> predicted classes' cell counts on it
+
+    def map_shares(self, top: int = 4) -> dict[str, dict[str, float]]:
+        """Category -> the ``top`` classes the predicted map gives its observed cells, as
+        shares of them (``void``: none of the categories)."""
+        names = ("void", *CATEGORIES)
+        out = {}
+        for c, n in self.map_counts.items():
+            total = max(int(n.sum()), 1)
+            best = np.argsort(-n, kind="stable")[:top]
+            out[c] = {names[k]: round(float(n[k]) / total, 3) for k in best if n[k]}
+        return out
 
     def by_category(self) -> dict[str, dict[str, float | int | None]]:
         """Per category: the means over its questions (top-down IoU, precision, recall;
@@ -251,6 +263,7 @@ class RealReport:
             "model": self.model,
             "categories": self.by_category(),
             "mean": self.means(),
+            "map_shares": self.map_shares(),
             "questions": [
                 {**asdict(r), "instances": list(r.instances), "ego_frames": list(r.ego_frames)}
                 for r in self.results
@@ -273,9 +286,14 @@ def _decode(png_b64: str) -> np.ndarray:
     return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) > 0
 
 
-def score_sequence(ctx, tour_id: str, seq: CheckSequence, on_answer=None) -> list[QuestionResult]:
+def score_sequence(
+    ctx, tour_id: str, seq: CheckSequence, on_answer=None,
+    map_counts: dict[str, np.ndarray] | None = None,
+) -> list[QuestionResult]:  # fmt: skip
     """Ask the sequence's questions of the tour's memory in ``ctx`` (a started
-    `ServiceContext`) and score them; ``on_answer(question, response)`` sees every answer."""
+    `ServiceContext`) and score them; ``on_answer(question, response)`` sees every answer.
+    ``map_counts``: category -> (classes,) cell counts of the predicted map's classes on the
+    category's observed cells, added to."""
     from service.schemas import AskRequest, OutputSpace
 
     snap = ctx.complete_snapshot(tour_id)
@@ -291,6 +309,13 @@ def score_sequence(ctx, tour_id: str, seq: CheckSequence, on_answer=None) -> lis
     frames = ctx.store.read_frames_at(tour_id, [i for i, _ in labels])
     seen = seen_frames(tour_frames(ctx, tour_id), seq, geom)
     by_id = {i.id: i for i in seq.instances}
+    classes = ctx.engine.semantic_map(snap.state)  # (rows, cols) the memory's predicted map
+    for c in seq.categories():
+        cells = polygon_mask([i.polygon_xy for i in seq.instances if i.category == c], geom)
+        ids = classes[cells & observed].astype(np.int64)
+        if map_counts is not None:
+            counts = np.bincount(ids, minlength=len(CATEGORIES) + 1)
+            map_counts[c] = map_counts.get(c, 0) + counts
     out = []
     for q in questions(seq, seen):
         resp = ctx.ask(tour_id, AskRequest(question=q.text, output=OutputSpace.EGOCENTRIC,
@@ -343,6 +368,7 @@ def evaluate_real(
                             ingest_nice=0)  # fmt: skip
         ctx = ServiceContext(settings)
         results: list[QuestionResult] = []
+        counts: dict[str, np.ndarray] = {}
         try:
             ctx.start(recover_folder=False)
             for s in seqs:
@@ -361,11 +387,11 @@ def evaluate_real(
                     if on_answer is not None:
                         on_answer(s, ctx, tour, q, resp)
 
-                results += score_sequence(ctx, rec.id, s, seen_answer)
+                results += score_sequence(ctx, rec.id, s, seen_answer, counts)
             model = ctx.engine.version
         finally:
             ctx.close()
-    return RealReport(model, tuple(results))
+    return RealReport(model, tuple(results), counts)
 
 
 def _f(v: float | None) -> str:
@@ -391,5 +417,7 @@ def format_table(report: RealReport) -> str:
     m = report.means()
     lines.append(f"| **mean** | | {_f(m['iou'])} | {_f(m['precision'])} | {_f(m['recall'])} | "
                  f"{_f(m['ego_iou'])} | |")  # fmt: skip
+    lines += ["", "| category | the predicted map on its cells |", "|---|---|"]
+    for c, shares in report.map_shares().items():
+        lines.append(f"| {c} | " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()) + " |")
     return "\n".join(lines)
-

@@ -123,3 +123,5 @@ def test_eval_real_on_fr3_cabinet(tmp_path: Path, capsys) -> None:
     assert len(q["ego_frames"]) == 6 and 0.0 <= q["egocentric"]["iou"] <= 1.0
     assert doc["categories"]["drawers"]["iou"] == q["topdown"]["iou"]
     assert f"{q['topdown']['iou']:5.3f}" in table
+    shares = doc["map_shares"]["drawers"]  # what the map calls the pedestal's cells
+    assert 0.0 < sum(shares.values()) <= 1.0 + 1e-6 and "| drawers | " in table
