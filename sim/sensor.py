@@ -36,6 +36,7 @@ import numpy as np
 from storage.conventions import Intrinsics
 
 __all__ = [
+    "EFFECTS",
     "SensorConfig",
     "SensorPreset",
     "SensorState",
@@ -47,7 +48,8 @@ __all__ = [
     "shadow_holes",
 ]
 
-_EFFECTS = (
+# SensorConfig's switches: depth, then colour
+EFFECTS = (
     "range_cut", "depth_noise", "disparity_steps", "edge_holes", "shadow_holes",
     "missing_returns", "misregistration", "exposure", "white_balance", "vignetting",
     "colour_noise", "motion_blur", "jpeg",
@@ -117,13 +119,13 @@ class SensorConfig:
     @property
     def enabled(self) -> tuple[str, ...]:
         """The names of the effects switched on."""
-        return tuple(e for e in _EFFECTS if getattr(self, e))
+        return tuple(e for e in EFFECTS if getattr(self, e))
 
     @classmethod
     def preset(cls, preset: SensorPreset | str) -> SensorConfig:
         """NONE: no effect. KINECT: every effect with the defaults (a Kinect v1)."""
         if SensorPreset(preset) is SensorPreset.KINECT:
-            return replace(cls(), **dict.fromkeys(_EFFECTS, True))
+            return replace(cls(), **dict.fromkeys(EFFECTS, True))
         return cls()
 
 

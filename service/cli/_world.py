@@ -18,9 +18,17 @@ MOTIONS = ("level", "handheld", "robot")  # sim.tour.Motion
 
 
 def add_world_options(p: argparse.ArgumentParser) -> None:
-    """Add --sensor, --motion, --camera-height, --camera-pitch and --camera-roll to ``p``."""
+    """Add --sensor, --sensor-without, --motion, --camera-height, --camera-pitch, --camera-roll,
+    --lamps and --ambient-occlusion to ``p``."""
     p.add_argument("--sensor", choices=SENSORS, default="none",
                    help="frames as this sensor records them (default: the renderer's)")  # fmt: skip
+    p.add_argument("--sensor-without", default=None, metavar="EFFECT[,EFFECT]",
+                   help="the sensor's effects to leave out, e.g. motion_blur,jpeg "
+                   "(sim.sensor.EFFECTS)")  # fmt: skip
+    p.add_argument("--lamps", type=int, default=0, help="extra lamps per room (default 0)")
+    p.add_argument("--ambient-occlusion", type=float, default=0.0, metavar="S",
+                   help="screen-space ambient occlusion of strength S in [0, 1] "
+                   "(default 0: off)")  # fmt: skip
     p.add_argument("--motion", choices=MOTIONS, default="level",
                    help="how the camera is carried: level (1.5 m, 15 degrees down), handheld "
                    "(1.2-1.7 m, wobbling), robot (0.3-1 m, level)")  # fmt: skip
@@ -35,7 +43,8 @@ def add_world_options(p: argparse.ArgumentParser) -> None:
 def world_config(args: argparse.Namespace, base: Any = None) -> Any:
     """``base`` (a `sim.world.WorldConfig`, default one) with the world options of ``args``;
     ValueError naming the option when one is malformed or impossible."""
-    from sim.sensor import SensorConfig
+    from sim.render import LightConfig
+    from sim.sensor import EFFECTS, SensorConfig
     from sim.tour import camera_config, parse_range
     from sim.world import WorldConfig
 
@@ -50,4 +59,18 @@ def world_config(args: argparse.Namespace, base: Any = None) -> Any:
     except ValueError as exc:
         raise ValueError(f"--motion/--camera-*: {exc}") from exc
     tour = dataclasses.replace(base.tour, camera=camera)
-    return dataclasses.replace(base, tour=tour, sensor=SensorConfig.preset(args.sensor))
+    sensor = SensorConfig.preset(args.sensor)
+    if args.sensor_without:
+        if args.sensor == "none":
+            raise ValueError("--sensor-without needs a --sensor to take effects from")
+        without = args.sensor_without.split(",")
+        unknown = sorted(set(without) - set(EFFECTS))
+        if unknown:
+            raise ValueError(f"--sensor-without: no effect {', '.join(unknown)}; the effects "
+                             f"are {', '.join(EFFECTS)}")  # fmt: skip
+        sensor = dataclasses.replace(sensor, **dict.fromkeys(without, False))
+    try:
+        light = LightConfig(lamps_per_room=args.lamps, ambient_occlusion=args.ambient_occlusion)
+    except ValueError as exc:
+        raise ValueError(f"--lamps/--ambient-occlusion: {exc}") from exc
+    return dataclasses.replace(base, tour=tour, sensor=sensor, light=light)

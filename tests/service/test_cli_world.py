@@ -53,6 +53,10 @@ def test_bad_camera_options_exit_2_naming_the_option(tmp_path: Path, capsys):
           "--camera-height", "1.7,1.2"], "height_m"),
         (["eval", "--houses", "1", "--camera-roll", "1,2,3"], "--camera-roll"),
         (["eval", "--houses", "1", "--motion", "robot", "--camera-pitch", "0,120"], "pitch_deg"),
+        (["eval", "--houses", "1", "--sensor", "kinect", "--sensor-without", "blur"],
+         "motion_blur"),
+        (["eval", "--houses", "1", "--sensor-without", "jpeg"], "needs a --sensor"),
+        (["eval", "--houses", "1", "--ambient-occlusion", "2"], "ambient_occlusion"),
     ]  # fmt: skip
     for argv, named in cases:
         assert main(argv) == 2, argv
@@ -78,3 +82,26 @@ def test_eval_keeps_tours_of_another_camera_apart_in_its_cache(tmp_path: Path):
     from storage.tourfile import read_frames
 
     assert np.allclose([f.c2w[2, 3] for f in read_frames(other)], 0.5)
+
+
+def test_world_options_build_the_world_config():
+    """test that the options turn into the sensor (less the effects left out), the camera and
+    the light of the world config, and that no option gives the default world."""
+    from service.cli import _parser
+    from service.cli._world import world_config
+    from sim.render import LightConfig
+    from sim.sensor import SensorConfig
+    from sim.world import WorldConfig
+
+    plain = _parser().parse_args(["eval", "--houses", "1"])
+    assert world_config(plain) == WorldConfig()
+    args = _parser().parse_args(["eval", "--houses", "1", "--sensor", "kinect",
+                                 "--sensor-without", "motion_blur,jpeg", "--motion", "handheld",
+                                 "--camera-roll=-5,5", "--lamps", "2",
+                                 "--ambient-occlusion", "0.5"])  # fmt: skip
+    cfg = world_config(args)
+    kinect = SensorConfig.preset("kinect")
+    assert cfg.sensor == dataclasses.replace(kinect, motion_blur=False, jpeg=False)
+    assert cfg.tour.camera == dataclasses.replace(CameraConfig.preset("handheld"),
+                                                  roll_deg=(-5.0, 5.0))  # fmt: skip
+    assert cfg.light == LightConfig(lamps_per_room=2, ambient_occlusion=0.5)
