@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from models.instances import MIN_INSTANCE_CELLS, instance_times
+from models.instances import instance_times
 from models.memory import SceneMemory
 from models.phrasing import QuestionError, QuestionKind, QuestionType, parse_question
 from service.engine import MemoryEngine
@@ -281,7 +281,8 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
     if parsed.kind in (QuestionKind.COUNT, QuestionKind.WHEN):
         mask = _mask(first.topdown.png_base64)
         if parsed.kind is QuestionKind.COUNT:
-            update["count"] = _count(ctx, tour_id, snap.state, mask)
+            update["count"] = _count(ctx, tour_id, snap.state, mask,
+                                     ctx.settings.min_instance_cells)  # fmt: skip
         else:
             update["when"] = _when(ctx, tour_id, snap.state, mask, parsed.type)
     if parsed.kind is QuestionKind.SEVERAL:
@@ -299,13 +300,16 @@ def _refs(ctx: ServiceContext, tour_id: str, frames: list[int]) -> dict[int, Fra
     return {i: FrameRef(index=i, stamp_ns=stamps.get(i)) for i in frames}
 
 
-def _count(ctx: ServiceContext, tour_id: str, state: SceneMemory, mask: np.ndarray) -> CountAnswer:
+def _count(
+    ctx: ServiceContext, tour_id: str, state: SceneMemory, mask: np.ndarray, min_cells: int
+) -> CountAnswer:
     """The answer mask's instances (`models.instances.instance_times`: connected regions,
-    gaps of a cell bridged) of at least `MIN_INSTANCE_CELLS` cells, largest first."""
+    gaps of a cell bridged) of at least ``min_cells`` cells (the service's
+    ``min_instance_cells``, the floor of the answer's `instances` too), largest first."""
     g, t = state.geom, state.temporal
     bits = t.bits.reshape(g.rows, g.cols, -1)  # (rows, cols, n_bins / 8)
     labels, sizes, first, last = instance_times(mask, bits, t.shift, t.n_frames)
-    keep = sorted((i for i in range(len(sizes)) if sizes[i] >= MIN_INSTANCE_CELLS),
+    keep = sorted((i for i in range(len(sizes)) if sizes[i] >= min_cells),
                   key=lambda i: -int(sizes[i]))  # fmt: skip
     n = max(t.n_frames - 1, 0)
     refs = _refs(ctx, tour_id, [min(int(first[i]), n) for i in keep]
@@ -325,7 +329,7 @@ def _count(ctx: ServiceContext, tour_id: str, state: SceneMemory, mask: np.ndarr
             png_base64=png_base64(labels[r0:r1, c0:c1] == i + 1),
             first_seen=refs[min(int(first[i]), n)], last_seen=refs[min(int(last[i]), n)],
         ))  # fmt: skip
-    return CountAnswer(count=len(out), min_area_m2=round(MIN_INSTANCE_CELLS * g.cell_m**2, 6),
+    return CountAnswer(count=len(out), min_area_m2=round(min_cells * g.cell_m**2, 6),
                        instances=out)  # fmt: skip
 
 

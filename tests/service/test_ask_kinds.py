@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from models.instances import MIN_INSTANCE_CELLS
 from service.app import create_app
 from sim.groundtruth import observed_cells
 from sim.questions import SEEN_FRACTION
@@ -51,7 +50,7 @@ def test_free_phrasing_is_answered_as_its_template(client, ready):
     assert free["count"] is None and free["when"] is None and free["objects"] is None
 
 
-def test_how_many_counts_the_answers_instances(client, ready):
+def test_how_many_counts_the_answers_instances(client, ready, settings):
     """test that a counting question gives as many instances as it counts, each a region of
     the answer mask of at least the minimum area, with its box, mask and sightings."""
     ans = _ask(client, ready, "how many chairs did you see?")
@@ -59,7 +58,8 @@ def test_how_many_counts_the_answers_instances(client, ready):
     mask = _png(ans["topdown"]["png_base64"]) > 0
     count, cell = ans["count"], ans["topdown"]["cell_m"]
     assert count["count"] == len(count["instances"]) >= 1  # the test threshold: a big region
-    assert count["min_area_m2"] == pytest.approx(MIN_INSTANCE_CELLS * cell * cell)
+    floor = settings.min_instance_cells  # the floor of the answer's instances too
+    assert count["min_area_m2"] == pytest.approx(floor * cell * cell)
     covered = np.zeros_like(mask)
     for inst in count["instances"]:
         b = inst["box"]
@@ -70,7 +70,7 @@ def test_how_many_counts_the_answers_instances(client, ready):
         assert (region <= mask).all() and not (region & covered).any()
         covered |= region
         assert inst["area_m2"] == pytest.approx(own.sum() * cell * cell)
-        assert own.sum() >= MIN_INSTANCE_CELLS
+        assert own.sum() >= floor
         assert 0 <= inst["first_seen"]["index"] <= inst["last_seen"]["index"] < 16
         assert inst["first_seen"]["stamp_ns"] == inst["first_seen"]["index"] * 100_000_000
 
