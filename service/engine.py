@@ -18,18 +18,44 @@ import torch
 
 from models.encoder import EncoderConfig
 from models.memory import MemoryConfig, SceneMemory
-from models.pipeline import PIPELINE_FILE, Frames, Pipeline
+from models.pipeline import CHECKPOINT_FILES, PIPELINE_FILE, Frames, Pipeline
 from service.settings import ModelPreset, Settings
 from storage.conventions import MapGeometry
 from storage.tourfile import TourFrame
 
-__all__ = ["MemoryEngine"]
+__all__ = ["MemoryEngine", "WeightsMissing", "missing_weights"]
 
 log = logging.getLogger(__name__)
 
 _TINY_ENCODER = EncoderConfig(widths=(8, 16, 32, 64), stem_width=8, feat_dim=16)
 _TINY_MEMORY = MemoryConfig(feat_dim=16, mem_dim=16, decoder_widths=(16,))
 _TINY_LINGUNET_WIDTH = 8
+
+
+class WeightsMissing(FileNotFoundError):
+    """No trained weights at ``path`` (``missing`` says what is not there), and untrained
+    models were not allowed (`Settings.allow_untrained`)."""
+
+    def __init__(self, path: Path, missing: str) -> None:
+        self.path, self.missing = path, missing
+        super().__init__(f"no trained weights in {path}: {missing}; give the folder that holds "
+                         f"them (--weights-dir), or allow untrained models (--allow-untrained)")
+
+
+def missing_weights(weights_dir: Path) -> str | None:
+    """What a folder lacks to hold trained weights (`Pipeline.from_dir`'s files), as a phrase;
+    None when it has them all."""
+    if not weights_dir.exists():
+        return "the folder does not exist"
+    if not weights_dir.is_dir():
+        return "it is not a folder"
+    names = [PIPELINE_FILE, *CHECKPOINT_FILES.values()]
+    absent = [n for n in names if not (weights_dir / n).is_file()]
+    if len(absent) == len(names):
+        return f"it holds none of {', '.join(names)}"
+    if absent:
+        return f"{', '.join(absent)} missing (a weights folder holds {', '.join(names)})"
+    return None
 
 
 def _fingerprint(pipeline: Pipeline) -> str:
@@ -66,21 +92,25 @@ class MemoryEngine:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> MemoryEngine:
-        """Trained weights from ``settings.weights_dir`` when there are any, else untrained
-        models (with a warning)."""
+        """Trained weights from ``settings.weights_dir``; without them `WeightsMissing`, or
+        untrained models (with a warning) where ``settings.allow_untrained``."""
         wdir = settings.weights_dir
-        if (wdir / PIPELINE_FILE).is_file():
+        missing = missing_weights(wdir)
+        if missing is None:
             pipeline = Pipeline.from_dir(wdir)
             version = f"{wdir.name}-{_fingerprint(pipeline)}"
             log.info("loaded weights from %s (model %s)", wdir, version)
             return cls(pipeline, version)
+        if not settings.allow_untrained:
+            raise WeightsMissing(wdir, missing)
         if settings.random_init_preset is ModelPreset.TINY:
             pipeline = Pipeline.random_init(_TINY_ENCODER, _TINY_MEMORY, _TINY_LINGUNET_WIDTH,
                                             seed=settings.random_init_seed)  # fmt: skip
         else:
             pipeline = Pipeline.random_init(seed=settings.random_init_seed)
         version = f"random-init-{_fingerprint(pipeline)}"
-        log.warning("no trained weights at %s; answers are untrained (model %s)", wdir, version)
+        log.warning("no trained weights at %s (%s); answers are untrained (model %s)", wdir,
+                    missing, version)  # fmt: skip
         return cls(pipeline, version)
 
     # -- states ---------------------------------------------------------------------------

@@ -29,6 +29,8 @@ class Settings(BaseModel):
 
     data_dir: Path = Path("data")
     weights_dir: Path = DEFAULT_WEIGHTS_DIR
+    # without trained weights in weights_dir: untrained models (True) or `WeightsMissing`
+    allow_untrained: bool = False
     random_init_seed: int = 0
     random_init_preset: ModelPreset = ModelPreset.DEFAULT
     max_part_bytes: int = Field(default=2 << 30, gt=0)

@@ -1,6 +1,11 @@
 """Floor and wall textures: GIMP's patterns (read from the installed ``gimp-data`` package, GPL,
 credited in docs/assets.md, never copied into the repository) and procedural numpy ones.
 
+A house's floors and walls draw from GIMP's patterns: where they are not installed,
+`floor_texture` and `wall_texture` raise `TexturesMissing` (naming the package), since
+procedural stand-ins would make other houses for the same seed. `PROCEDURAL_FALLBACK` is the
+texture set that asks for those stand-ins explicitly.
+
 Every texture is (H, W, 3) uint8 RGB with row 0 at the top (v = 1), seamless when repeated, and
 comes with the size in metres one repetition should cover: the house generator sets
 ``uv = world metres / tile_m``.
@@ -9,13 +14,17 @@ comes with the size in metres one repetition should cover: the house generator s
 from __future__ import annotations
 
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 __all__ = [
     "GIMP_PATTERN_DIR",
+    "PROCEDURAL_FALLBACK",
     "PROCEDURAL_KINDS",
+    "ProceduralFallback",
+    "TexturesMissing",
     "floor_texture",
     "gimp_patterns",
     "load_gimp_pattern",
@@ -111,6 +120,30 @@ def gimp_patterns(kind: str) -> list[Path]:
     )
 
 
+class TexturesMissing(FileNotFoundError):
+    """GIMP's curated patterns of ``kind`` are not (all) installed under `GIMP_PATTERN_DIR`."""
+
+    def __init__(self, kind: str, missing: list[str]) -> None:
+        self.kind, self.missing = kind, missing
+        super().__init__(
+            f"GIMP's {kind} patterns are not installed ({', '.join(missing)} missing under "
+            f"{GIMP_PATTERN_DIR}): install the Debian package gimp-data, or ask for procedural "
+            "textures (sim.textures.PROCEDURAL_FALLBACK), which make other houses for the same seed"
+        )
+
+
+def _installed_patterns(kind: str, procedural_fallback: bool) -> list[Path]:
+    """`gimp_patterns` of ``kind``; `TexturesMissing` where some of them are not installed,
+    unless ``procedural_fallback`` (then those installed, maybe none)."""
+    paths = gimp_patterns(kind)
+    if not procedural_fallback:
+        curated = sorted(rel for rel, (kinds, _) in _GIMP.items() if kind in kinds)
+        missing = [rel for rel in curated if not (GIMP_PATTERN_DIR / rel).is_file()]
+        if missing:
+            raise TexturesMissing(kind, missing)
+    return paths
+
+
 def pattern_tile_m(path: str | Path) -> float:
     """Metres one repetition of a curated GIMP pattern covers (0.5 for one not curated)."""
     rel = Path(path).relative_to(GIMP_PATTERN_DIR).as_posix() if Path(path).is_absolute() else path
@@ -203,16 +236,20 @@ def _choose(rng: np.random.Generator, mix: tuple[tuple[str, float], ...]) -> str
     return names[int(rng.choice(len(names), p=w / w.sum()))]
 
 
-def floor_texture(rng: np.random.Generator, room_type: str) -> tuple[np.ndarray, float]:
+def floor_texture(
+    rng: np.random.Generator, room_type: str, procedural_fallback: bool = False
+) -> tuple[np.ndarray, float]:
     """(texture (H, W, 3) uint8, tile size m) for a room's floor, e.g. tiles in a bathroom.
 
     room_type: e.g. "bathroom", "kitchen", "bedroom", "living", anything else gets a generic mix.
+    A GIMP pattern drawn where gimp-data is not installed: `TexturesMissing`, or with
+    ``procedural_fallback`` a procedural texture (one random draw fewer: another house).
     """
     key = room_type.lower().replace("_", " ").strip()
     mix = _FLOOR_MIX.get(_ROOM_ALIASES.get(key, key), _FLOOR_DEFAULT)
     source = _choose(rng, mix)
     if source.startswith("g:"):
-        paths = gimp_patterns(source[2:])
+        paths = _installed_patterns(source[2:], procedural_fallback)
         if paths:
             path = paths[int(rng.integers(len(paths)))]
             tex = load_gimp_pattern(path)
@@ -222,13 +259,16 @@ def floor_texture(rng: np.random.Generator, room_type: str) -> tuple[np.ndarray,
     return _tint(procedural(source, rng), rng, 0.04), float(rng.uniform(*tile_m))
 
 
-def wall_texture(rng: np.random.Generator) -> tuple[np.ndarray, float]:
-    """(texture (H, W, 3) uint8, tile size m) for walls: mostly paint, sometimes paper or brick."""
+def wall_texture(
+    rng: np.random.Generator, procedural_fallback: bool = False
+) -> tuple[np.ndarray, float]:
+    """(texture (H, W, 3) uint8, tile size m) for walls: mostly paint, sometimes paper or brick;
+    GIMP's patterns missing: as `floor_texture`."""
     paint = _WALL_PAINTS[int(rng.integers(len(_WALL_PAINTS)))]
     source = _choose(rng, (("plaster", 0.5), ("g:plaster", 0.2), ("g:paper", 0.1),
                            ("g:brick", 0.08), ("g:fabric", 0.06), ("fabric", 0.06)))  # fmt: skip
     if source.startswith("g:"):
-        paths = gimp_patterns(source[2:])
+        paths = _installed_patterns(source[2:], procedural_fallback)
         if paths:
             path = paths[int(rng.integers(len(paths)))]
             tex, tile_m = load_gimp_pattern(path), pattern_tile_m(path) * rng.uniform(0.9, 1.2)
@@ -239,3 +279,19 @@ def wall_texture(rng: np.random.Generator) -> tuple[np.ndarray, float]:
     if source == "fabric":
         return _paint(procedural("fabric", rng), paint, 0.6), float(rng.uniform(0.3, 0.6))
     return _paint(procedural("plaster", rng), paint, 1.0), float(rng.uniform(1.0, 2.0))
+
+
+@dataclass(frozen=True)
+class ProceduralFallback:
+    """A texture set for `sim.house` (``textures=``) that makes procedural floors and walls
+    where GIMP's patterns are not installed, instead of `TexturesMissing`: for the same seed,
+    other houses than with the patterns."""
+
+    def floor_texture(self, rng: np.random.Generator, room_type: str) -> tuple[np.ndarray, float]:
+        return floor_texture(rng, room_type, procedural_fallback=True)
+
+    def wall_texture(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        return wall_texture(rng, procedural_fallback=True)
+
+
+PROCEDURAL_FALLBACK = ProceduralFallback()

@@ -20,6 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     ex.add_argument("--out", required=True, help="output .mcap path")
     ex.add_argument("--weights-dir", default=None, help="weights (default: the shipped ones)")
     ex.add_argument("--question", action="append", help="also answer this (repeatable)")
+    ex.add_argument("--allow-untrained", action="store_true",
+                    help="untrained models when the weights folder has none (tests)")  # fmt: skip
     ex.add_argument(
         "--max-mask-frames",
         type=int,
@@ -44,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(
         data_dir=Path(args.data_dir),
         weights_dir=Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR,
+        allow_untrained=args.allow_untrained,
     )
     ctx = ServiceContext(settings)
     out = Path(args.out)

@@ -23,10 +23,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--weights-dir", default=None, help="trained weights (default: the repository's weights/)"
     )
     serve.add_argument(
+        "--allow-untrained",
+        action="store_true",
+        help="serve untrained models when the weights folder has no trained weights (tests, "
+        "timing); without it the service refuses to start",
+    )
+    serve.add_argument(
         "--random-init-preset",
         choices=("default", "tiny"),
         default="default",
-        help="model sizes when there are no weights (tiny: tests)",
+        help="untrained models' sizes, with --allow-untrained (tiny: tests)",
     )
     serve.add_argument(
         "--answer-threshold",
@@ -70,12 +76,19 @@ def run(args: argparse.Namespace) -> int:
     from models.pipeline import CudaPrecision
     from service._http import header_timeout_protocol
     from service.app import create_app
+    from service.engine import WeightsMissing, missing_weights
     from service.settings import ModelPreset, Settings
 
     device_from(args)  # exit 2 with why before anything starts
+    weights_dir = Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR
+    missing = missing_weights(weights_dir)
+    if missing is not None and not args.allow_untrained:
+        sys.stderr.write(f"emqa: error: {WeightsMissing(weights_dir, missing)}\n")
+        return 2
     settings = Settings(
         data_dir=Path(args.data_dir),
-        weights_dir=Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS_DIR,
+        weights_dir=weights_dir,
+        allow_untrained=args.allow_untrained,
         random_init_preset=ModelPreset(args.random_init_preset),
         answer_threshold=args.answer_threshold,
         egocentric_threshold=args.egocentric_threshold,

@@ -72,8 +72,9 @@ def run_api(work: Path, part: Path, max_examples: int, tours: int = 12, seed: in
     keys.unlink(missing_ok=True)
     # a generous tenant: the run is about the handlers, not about the rate limit (429)
     key = add_key(keys, "schemathesis", max_tours=1 << 20, requests_per_s=1e6, burst=1 << 20)
-    args = ["--data-dir", str(work / "api-data"), "--random-init-preset", "tiny",
-            "--weights-dir", str(work / "no-weights"), "--keys-file", str(keys)]  # fmt: skip
+    args = ["--data-dir", str(work / "api-data"), "--allow-untrained", "--random-init-preset",
+            "tiny", "--weights-dir", str(work / "no-weights"),
+            "--keys-file", str(keys)]  # fmt: skip
     server = Server(args, work / "api.log", env=repo_env())
     try:
         server.wait_up()

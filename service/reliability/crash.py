@@ -69,7 +69,7 @@ def kill_points(n_parts: int, quick: bool, random_kills: int, ref_s: float,
 
 
 def _server_args(data: Path) -> list[str]:
-    return ["--data-dir", str(data), "--random-init-preset", "tiny",
+    return ["--data-dir", str(data), "--allow-untrained", "--random-init-preset", "tiny",
             "--weights-dir", str(data.parent / "no-weights")]  # fmt: skip
 
 

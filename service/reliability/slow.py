@@ -127,8 +127,9 @@ def run_slow(
     with a far longer bound, as stock uvicorn has none) starts the server with another."""
     data = work / "slow-data"
     bound = timeout_s if server_timeout_s is None else server_timeout_s
-    args = ["--data-dir", str(data), "--random-init-preset", "tiny", "--weights-dir",
-            str(work / "no-weights"), "--header-timeout-s", str(bound)]  # fmt: skip
+    args = ["--data-dir", str(data), "--allow-untrained", "--random-init-preset", "tiny",
+            "--weights-dir", str(work / "no-weights"),
+            "--header-timeout-s", str(bound)]  # fmt: skip
     server = Server(args, work / "slow.log", env=repo_env())
     try:
         server.wait_up()

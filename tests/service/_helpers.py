@@ -15,7 +15,7 @@ def make_settings(data_dir: Path, **overrides: object) -> Settings:
     so masks are not empty), storage under ``data_dir``."""
     base: dict = dict(
         data_dir=data_dir, weights_dir=data_dir.parent / "no-weights",
-        random_init_preset=ModelPreset.TINY, answer_threshold=1e-4,
+        allow_untrained=True, random_init_preset=ModelPreset.TINY, answer_threshold=1e-4,
     )  # fmt: skip
     return Settings(**{**base, **overrides})
 

@@ -36,7 +36,7 @@ def serve(
     the tiny untrained models answer; the low threshold keeps the masks non-empty (None: the
     threshold calibrated with the weights)."""
     args = ["--data-dir", str(data_dir), "--weights-dir", str(weights_dir),
-            "--random-init-preset", "tiny"]  # fmt: skip
+            "--allow-untrained", "--random-init-preset", "tiny"]  # fmt: skip
     if threshold is not None:
         args += ["--answer-threshold", str(threshold)]
     data_dir.mkdir(parents=True, exist_ok=True)

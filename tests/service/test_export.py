@@ -137,7 +137,8 @@ def test_the_cli_export_writes_the_same_topics(client, tour, settings, tmp_path:
     client.post(f"/tours/{tid}/ask", json={"question": QUESTIONS[0]})
     out = tmp_path / "cli.mcap"
     args = ["export", "--data-dir", str(settings.data_dir), "--tour", tid, "--out", str(out),
-            "--weights-dir", str(settings.weights_dir), "--question", QUESTIONS[1]]  # fmt: skip
+            "--weights-dir", str(settings.weights_dir), "--allow-untrained",
+            "--question", QUESTIONS[1]]  # fmt: skip
     assert main(args) == 0
     with open(out, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}

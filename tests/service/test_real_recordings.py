@@ -122,7 +122,8 @@ def test_a_real_recording_without_a_floor_is_refused_over_http(floorless, tmp_pa
         for p in sorted(folder.rglob("*")):
             if p.is_file():
                 zf.write(p, f"seq/{p.relative_to(folder)}")
-    settings = Settings(data_dir=tmp_path / "data", weights_dir=tmp_path / "no-weights")
+    settings = Settings(data_dir=tmp_path / "data", weights_dir=tmp_path / "no-weights",
+                        allow_untrained=True)  # fmt: skip
     with TestClient(create_app(settings)) as client:
         r = client.post("/tours", params={"up": "auto"}, content=cropped.read_bytes(),
                         headers=MCAP)  # fmt: skip

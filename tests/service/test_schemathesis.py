@@ -23,8 +23,8 @@ def test_no_server_errors_and_responses_as_documented(tmp_path: Path) -> None:
         if os.environ.get("CI"):
             pytest.fail("schemathesis missing: it is in the dev extra")
         pytest.skip("schemathesis not installed")
-    args = ["--data-dir", str(tmp_path / "data"), "--random-init-preset", "tiny",
-            "--weights-dir", str(tmp_path / "none")]  # fmt: skip
+    args = ["--data-dir", str(tmp_path / "data"), "--allow-untrained", "--random-init-preset",
+            "tiny", "--weights-dir", str(tmp_path / "none")]  # fmt: skip
     with local_server(args, tmp_path / "server.log") as client:
         run = subprocess.run(
             [exe, "run", f"{str(client.base_url).rstrip('/')}/openapi.json", "--checks", "all",

@@ -33,7 +33,7 @@ def _raw_get(port: int, target: str) -> tuple[int, bytes]:
 def test_traversal_attempts_are_refused(tmp_path: Path) -> None:
     (tmp_path / "secret.txt").write_text(SECRET)
     data = tmp_path / "data"
-    args = ["--data-dir", str(data), "--random-init-preset", "tiny",
+    args = ["--data-dir", str(data), "--allow-untrained", "--random-init-preset", "tiny",
             "--weights-dir", str(tmp_path / "none")]  # fmt: skip
     with local_server(args, tmp_path / "s.log") as client:
         port = int(str(client.base_url).rsplit(":", 1)[1].strip("/"))
