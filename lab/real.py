@@ -36,7 +36,7 @@ import numpy as np
 from lab._ortho import polygon_mask
 from lab.metrics import MaskScores, mask_scores
 from models.projection import MAX_ABOVE_CAMERA_M
-from storage.conventions import CATEGORIES, MapGeometry, backproject
+from storage.conventions import CATEGORIES, SEEN_FRACTION, MapGeometry, backproject
 from storage.tourfile import TourFrame
 from storage.tum import CAMERAS, TumOptions, import_tum
 
@@ -61,7 +61,6 @@ log = logging.getLogger(__name__)
 
 CHECK_DIR = Path(__file__).resolve().parent / "realcheck"
 SEQUENCES = ("tum_fr1_rpy_every3", "fr3_cabinet")
-SEEN_FRACTION = 0.10  # an instance is seen when a frame observes more than this of its cells
 MIN_EGO_PIXELS = 50  # a labelled frame counts for a question when it shows this many answer px
 
 
