@@ -271,7 +271,7 @@ def calibrate(
     `write_timing_weight`). Then, with ``class_weights``, Ours+temporal's map's class weights
     fitted with its threshold (`fit_class_weights`; ``class_weights`` in the result, written
     by `write_class_weights`); then, with ``spatial_prior`` (off by default: on held-out
-    houses it did not pay, docs/models.md "Session 26"), its decoder prior's multiple on
+    houses it did not pay, docs/models.md), its decoder prior's multiple on
     spatial questions (`fit_spatial_prior`; ``spatial_prior``, written by
     `write_spatial_prior`). Both are shared by Ours, whose threshold is chosen again with them
     (``iou_ours_class_weights``). What is fitted starts from neutral (no class weights, a

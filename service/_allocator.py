@@ -10,7 +10,7 @@ threads: so every batch touched fresh pages, each page faulted in and zeroed by 
 `tune_allocator` fixes the mmap threshold at glibc's largest (32 MB), keeps up to 1 GB of freed
 memory in the process, and puts every thread on the one main arena (whose heap is never
 unmapped), so the same blocks serve the next batch. Measured on the 2-core AVX2 EPYC
-(docs/performance.md, "Session 27"): `emqa serve` ingesting a 160-frame tour over HTTP took
+(docs/performance.md, the allocator): `emqa serve` ingesting a 160-frame tour over HTTP took
 7,000-8,300 page faults a frame before and about 1,000 after, 13.7 against 10.5 CPU seconds,
 and 18.5-20.0 against 23.8-25.4 frames/s; the same peak resident size (865 against 802 MB).
 A question on a 1000x1000 map took 15,000-25,000 faults before and 2,600-3,300 after (the
