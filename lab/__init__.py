@@ -1,2 +1,2 @@
-"""emqa lab: training and evaluation of the models (`emqa train`, `emqa eval`,
-`emqa calibrate`, `emqa ceilings`); the service never imports it."""
+"""emqa lab: training and evaluation of the models (`emqa train`, `emqa eval`, `emqa calibrate`,
+`emqa ceilings`). The CLI's commands import it; the HTTP service and `models` never do."""
