@@ -7,7 +7,7 @@ already recorded in ``train_log.json`` are skipped (`lab.train.train`), and a ca
 already recorded is not repeated. ``train_log.json`` keeps the recipe itself and its sha256, so
 a weights folder says exactly which recipe made it.
 
-The form (every key but ``data`` and ``stages`` optional; ``world`` holds `sim.world.WorldConfig`
+The form (every key but ``data`` and ``stages`` optional; ``note`` is free text on the choices; ``world`` holds `sim.world.WorldConfig`
 fields, nested configs as objects)::
 
     {
@@ -139,7 +139,7 @@ def load_recipe(path: str | Path) -> Recipe:
         raw = json.loads(text)
     except json.JSONDecodeError as e:
         raise RecipeError(f"recipe {path}: not JSON ({e})") from None
-    top = _keys("recipe", raw, {"name", "world", "data", "stages", "pose_noise",
+    top = _keys("recipe", raw, {"name", "note", "world", "data", "stages", "pose_noise",
                                 "feat_upsample", "calibrate"}, {"data", "stages"})  # fmt: skip
     shared_world = _keys("recipe.world", top.get("world", {}), _world_fields())
     data = []
