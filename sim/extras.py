@@ -39,7 +39,7 @@ __all__ = ["furnish_extras"]
 
 # floor pieces of the 18: room type -> [(category, min, max, probability, against a wall)]
 _FLOOR_PLAN: dict[RoomType, list[tuple[str, int, int, float, bool]]] = {
-    RoomType.LIVING: [("piano", 1, 1, 0.5, True), ("lamp", 1, 2, 0.7, True),
+    RoomType.LIVING: [("piano", 1, 1, 0.8, True), ("lamp", 1, 2, 0.7, True),
                       ("radiator", 1, 2, 0.6, True), ("bin", 1, 1, 0.2, True)],
     RoomType.BEDROOM: [("radiator", 1, 1, 0.5, True), ("lamp", 1, 1, 0.3, True),
                        ("bin", 1, 1, 0.3, True)],
@@ -49,7 +49,7 @@ _FLOOR_PLAN: dict[RoomType, list[tuple[str, int, int, float, bool]]] = {
     RoomType.BATHROOM: [("toilet", 1, 1, 1.0, True), ("bathtub", 1, 1, 0.6, True),
                         ("shower", 1, 1, 0.6, True), ("washing_machine", 1, 1, 0.3, True),
                         ("radiator", 1, 1, 0.7, True), ("bin", 1, 1, 0.5, True)],
-    RoomType.OFFICE: [("piano", 1, 1, 0.2, True), ("bin", 1, 1, 0.7, True),
+    RoomType.OFFICE: [("piano", 1, 1, 0.3, True), ("bin", 1, 1, 0.7, True),
                       ("radiator", 1, 1, 0.5, True), ("lamp", 1, 1, 0.3, True)],
     RoomType.HALL: [("radiator", 1, 1, 0.4, True), ("bin", 1, 1, 0.2, True),
                     ("lamp", 1, 1, 0.2, True)],
@@ -184,9 +184,8 @@ def _door_leaves(ex: _Extras) -> None:
             inward = 1.0 if abs(d.c - room.rect.y0) < 1e-6 else -1.0
             x, y = along, d.c + inward * (t2 + lw / 2)
             yaw = math.pi / 2 if inward > 0 else -math.pi / 2
-        size = (lw, m.depth_m, d.height - 0.02)
-        ex.add(Placement(0, "door", m.key, m.name, room.index, x, y, 0.0, yaw, size, mesh,
-                         blocks=False))  # fmt: skip
+        size = (lw, 0.05, d.height - 0.02)  # its footprint: the leaf, not the handles
+        ex.add(Placement(0, "door", m.key, m.name, room.index, x, y, 0.0, yaw, size, mesh))
 
 
 # --- floor pieces ------------------------------------------------------------------------------

@@ -50,14 +50,15 @@ def test_extras_leave_the_papers_furniture_in_place(all_worlds):
         assert ids == list(range(n + 1, len(w.placements) + 1))
 
 
-def test_the_tour_walks_through_door_leaves_and_over_rugs(all_worlds):
-    """test that door leaves, rugs and wall pieces do not block the tour, and floor pieces do."""
+def test_the_tour_walks_over_rugs_and_round_door_leaves(all_worlds):
+    """test that rugs and wall pieces do not block the tour, and door leaves and floor pieces
+    do, while every house is still toured."""
     for w in all_worlds:
         assert len([p for p in w.placements if p.category == "door"]) == len(w.house.doors)
         for p in w.placements:
-            if p.category in ("door", "rug", "window", "mirror"):
+            if p.category in ("rug", "window", "mirror"):
                 assert not p.blocks, p.category
-            if p.category in ("fridge", "oven", "toilet", "bathtub", "shower", "piano", "bin"):
+            if p.category in ("door", "fridge", "oven", "toilet", "bathtub", "shower", "bin"):
                 assert p.blocks, p.category
     assert all(len(w.c2w) > 100 for w in all_worlds)
 
