@@ -216,6 +216,7 @@ class RealReport:
     model: str
     results: tuple[QuestionResult, ...]
     map_counts: dict[str, np.ndarray]  # category -> predicted classes' cell counts on it
+    maps: dict[str, dict]  # sequence -> its memory's map geometry (`MapGeometry.to_dict`)
 
     def map_shares(self, top: int = 4) -> dict[str, dict[str, float]]:
         """Category -> the ``top`` classes the predicted map gives its observed cells, as
@@ -263,6 +264,7 @@ class RealReport:
             "categories": self.by_category(),
             "mean": self.means(),
             "map_shares": self.map_shares(),
+            "maps": self.maps,
             "questions": [
                 {**asdict(r), "instances": list(r.instances), "ego_frames": list(r.ego_frames)}
                 for r in self.results
@@ -368,6 +370,7 @@ def evaluate_real(
         ctx = ServiceContext(settings)
         results: list[QuestionResult] = []
         counts: dict[str, np.ndarray] = {}
+        maps: dict[str, dict] = {}
         try:
             ctx.start(recover_folder=False)
             for s in seqs:
@@ -387,10 +390,11 @@ def evaluate_real(
                         on_answer(s, ctx, tour, q, resp)
 
                 results += score_sequence(ctx, rec.id, s, seen_answer, counts)
+                maps[s.name] = ctx.memories.snapshot(rec.id).state.geom.to_dict()
             model = ctx.engine.version
         finally:
             ctx.close()
-    return RealReport(model, tuple(results), counts)
+    return RealReport(model, tuple(results), counts, maps)
 
 
 def _f(v: float | None) -> str:

@@ -123,5 +123,8 @@ def test_eval_real_on_fr3_cabinet(tmp_path: Path, capsys) -> None:
     assert len(q["ego_frames"]) == 6 and 0.0 <= q["egocentric"]["iou"] <= 1.0
     assert doc["categories"]["drawers"]["iou"] == q["topdown"]["iou"]
     assert f"{q['topdown']['iou']:5.3f}" in table
+    g = doc["maps"]["fr3_cabinet"]  # the memory's cells lie on the lattice of world (0, 0)
+    for k in ("origin_x", "origin_y"):
+        assert g[k] / g["cell_m"] == pytest.approx(round(g[k] / g["cell_m"]), abs=1e-6)
     shares = doc["map_shares"]["drawers"]  # what the map calls the pedestal's cells
     assert 0.0 < sum(shares.values()) <= 1.0 + 1e-6 and "| drawers | " in table
