@@ -42,7 +42,10 @@ def _credit(img: np.ndarray) -> np.ndarray:
 
 def _decode(png_b64: str) -> np.ndarray:
     buf = np.frombuffer(base64.b64decode(png_b64), np.uint8)
-    return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError("an answer's mask is not a PNG")
+    return img
 
 
 def _outline(img: np.ndarray, seq: CheckSequence, o: Orthophoto, top: int = 0) -> None:
@@ -62,8 +65,9 @@ def _bbox(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
     if not len(rows):
         return 0, mask.shape[0], 0, mask.shape[1]
-    return (max(0, rows[0] - margin), min(mask.shape[0], rows[-1] + 1 + margin),
-            max(0, cols[0] - margin), min(mask.shape[1], cols[-1] + 1 + margin))  # fmt: skip
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    return (max(0, r0 - margin), min(mask.shape[0], r1 + margin),
+            max(0, c0 - margin), min(mask.shape[1], c1 + margin))  # fmt: skip
 
 
 def _legend(img: np.ndarray, classes: np.ndarray, seq: CheckSequence) -> np.ndarray:
@@ -122,9 +126,8 @@ class Pictures:
         left = np.ascontiguousarray(left[::-1])
         _outline(left, seq, ortho)
         classes = to_grid(ctx.engine.semantic_map(state), state.geom, g)
-        right = cv2.imdecode(np.frombuffer(semantic_map_png(classes, observed.astype(bool),
-                                                            legend=False), np.uint8),
-                             cv2.IMREAD_COLOR)[..., ::-1].copy()  # fmt: skip
+        png = semantic_map_png(classes, observed.astype(bool), legend=False)
+        right = _decode(base64.b64encode(png).decode())[..., ::-1].copy()  # BGR -> RGB
         _outline(right, seq, ortho)
         seen = observed.astype(bool)
         r0, r1, c0, c1 = _bbox(seen[::-1] | answer[::-1], margin=10)  # north up, as the images
@@ -148,5 +151,5 @@ def write_small_png(path: Path, rgb: np.ndarray, colours: int = 64) -> None:
     crit = (cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
     cv2.setRNGSeed(0)
     _, labels, centres = cv2.kmeans(z, colours, None, crit, 1, cv2.KMEANS_PP_CENTERS)
-    q = centres.round().astype(np.uint8)[labels[:, 0]].reshape(rgb.shape)
+    q = centres.round().astype(np.uint8)[np.asarray(labels, np.intp)[:, 0]].reshape(rgb.shape)
     cv2.imwrite(str(path), q[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])

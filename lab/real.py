@@ -284,7 +284,10 @@ def tour_frames(ctx, tour_id: str) -> Iterable[TourFrame]:
 
 def _decode(png_b64: str) -> np.ndarray:
     buf = np.frombuffer(base64.b64decode(png_b64), np.uint8)
-    return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) > 0
+    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ValueError("an answer's mask is not a PNG")
+    return np.asarray(img > 0)
 
 
 def score_sequence(
