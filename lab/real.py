@@ -352,10 +352,11 @@ def score_sequence(
 def evaluate_real(
     real_dir: Path, weights_dir: Path, sequences: Iterable[str] = SEQUENCES,
     work_dir: Path | None = None, say: Callable[[str], None] | None = None,
-    on_answer: Callable | None = None,
+    on_answer: Callable | None = None, device: str = "cpu",
 ) -> RealReport:  # fmt: skip
     """Import, ingest and score each sequence (the module docstring); ``work_dir``: where the
-    service's data folder goes (a temporary folder by default). ``on_answer(seq, ctx, tour_id,
+    service's data folder goes (a temporary folder by default); ``device``: where the service's
+    models run (`Settings.device`). ``on_answer(seq, ctx, tour_id,
     question, response)``: called with every answer (the pictures)."""
     from service.context import ServiceContext
     from service.settings import Settings
@@ -369,7 +370,7 @@ def evaluate_real(
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
         settings = Settings(data_dir=Path(tmp) / "data", weights_dir=weights_dir,
                             max_egocentric_frames=max([16, *(len(s.frames) for s in seqs)]),
-                            ingest_nice=0)  # fmt: skip
+                            ingest_nice=0, device=device)  # fmt: skip
         ctx = ServiceContext(settings)
         results: list[QuestionResult] = []
         counts: dict[str, np.ndarray] = {}

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from service.cli._device import add_device_options, device_from
 from service.settings import DEFAULT_WEIGHTS_DIR
 
 __all__ = ["add_parser", "run"]
@@ -25,6 +26,7 @@ def add_parser(sources: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "(repeatable; default: both)")  # fmt: skip
     rp.add_argument("--pictures", type=Path, default=None,
                     help="also draw docs/real.md's pictures (real-*.png) here")  # fmt: skip
+    add_device_options(rp, precision=False)
     rp.set_defaults(func=run)
     return rp
 
@@ -32,11 +34,13 @@ def add_parser(sources: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from lab._realpictures import Pictures
     from lab.real import SEQUENCES, default_real_dir, evaluate_real, format_table, load_sequence
+    from models.device import describe_device
 
     def say(msg: str) -> None:
         sys.stderr.write(f"{msg}\n")
         sys.stderr.flush()
 
+    device = device_from(args)  # exit 2 with why before any work
     real_dir = args.real_dir or default_real_dir()
     if not real_dir.is_dir():
         say(f"emqa: error: {real_dir} is missing: the real sequences are read from "
@@ -50,10 +54,12 @@ def run(args: argparse.Namespace) -> int:
         load_sequence(name)  # ValueError naming the known ones: exit 2
     pictures = Pictures(args.pictures, real_dir) if args.pictures else None
     report = evaluate_real(real_dir, weights, args.sequence or SEQUENCES, say=say,
-                           on_answer=pictures.on_answer if pictures else None)  # fmt: skip
+                           on_answer=pictures.on_answer if pictures else None,
+                           device=str(device))  # fmt: skip
     if pictures is not None:
         pictures.write()
     print(format_table(report))
     if args.json is not None:
-        args.json.write_text(json.dumps(report.to_json(), indent=1) + "\n")
+        out = {"device": describe_device(device), **report.to_json()}
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
     return 0

@@ -79,7 +79,8 @@ def test_the_cli_exits_2_with_the_sentence_for_cuda_without_cuda() -> None:
 
 
 @pytest.mark.skipif(not NO_CUDA, reason="this machine has CUDA")
-@pytest.mark.parametrize("command", [["serve"], ["bench"]])
+@pytest.mark.parametrize("command", [["serve"], ["bench"], ["train", "--data", "nowhere"],
+                                     ["eval", "real"]])  # fmt: skip
 def test_every_model_command_refuses_cuda_without_cuda(command: list[str], capsys) -> None:
     """test that the commands that run models, given ``--device cuda:0``, exit 2 with the
     sentence through `service.cli.main`, and a garbage device is refused by the parser."""
