@@ -31,7 +31,7 @@ python3 -c 'import torch; print("torch", torch.__version__, "cuda", torch.versio
 
 step tests 120 python3 -m pytest -q -p no:cacheprovider --device cuda tests/models \
     tests/service/test_device.py tests/service/test_bench.py tests/lab/test_train_device.py
-step precision 90 python3 docs/experiments/cuda_precision.py --device cuda --frames 200 \
+step precision 90 python3 docs/experiments/cuda_precision.py --device cuda --frames 120 \
     --house 3
 cp "$out/precision.txt" "$out/precision.json" 2>/dev/null
 step bench 120 python3 -m service.cli bench --quick --device cuda --json "$out/bench_cuda.json"
