@@ -1,7 +1,8 @@
 """Answering: questions answered in arrival order on one inference thread (`AnswerQueue`),
 masks become PNGs and connected regions (`instances`), top-down answers become egocentric
 masks; `ask` reads free phrasing (`models.phrasing`) and adds the answer kinds: how many,
-when, several objects."""
+when, several objects, and the rooms (`models.rooms`): which room an object is in, what a
+room holds, and where-questions narrowed to a room."""
 
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ import numpy as np
 from models.instances import instance_times
 from models.memory import SceneMemory
 from models.phrasing import QuestionError, QuestionKind, QuestionType, parse_question
+from models.rooms import RoomConfig, RoomMap, segment_rooms
 from service.engine import MemoryEngine
-from service.errors import Busy
+from service.errors import Busy, MemoryEmpty
 from service.schemas import (
     AskRequest,
     AskResponse,
@@ -31,8 +33,12 @@ from service.schemas import (
     CountedInstance,
     FrameRef,
     FrameSpan,
+    Instance,
     ObjectAnswer,
     Parsed,
+    RoomAnswer,
+    RoomOut,
+    TopdownMask,
     WhenAnswer,
 )
 from sim.questions import SEEN_FRACTION, intervals
@@ -46,10 +52,10 @@ __all__ = [
     "AnswerQueue",
     "CategoryNotInModel",
     "Region",
-    "RoomsNotSupported",
     "ask",
     "png_base64",
     "regions",
+    "room_map",
 ]
 
 log = logging.getLogger(__name__)
@@ -220,14 +226,6 @@ def regions(mask: np.ndarray, geom: MapGeometry, min_cells: int, limit: int) -> 
 MAX_OBJECTS = 8  # objects in one question: each is one more answer of the model
 
 
-class RoomsNotSupported(QuestionError):
-    def __init__(self, text: str) -> None:
-        super().__init__(
-            f"room questions are not supported yet ({text!r} names a room): the memory has no "
-            "room segmentation of the map; ask where the object is", reason="rooms_not_supported",
-        )  # fmt: skip
-
-
 class CategoryNotInModel(QuestionError):
     def __init__(self, category: str, known: tuple[str, ...]) -> None:
         super().__init__(
@@ -247,14 +245,18 @@ def _mask(b64: str) -> np.ndarray:
 
 def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> AskResponse:
     """A question in free phrasing: parsed (422 for an unknown object, a sentence that is not
-    a question about a place, a room, or a category the loaded model was not trained on),
-    each object's template answered by `ServiceContext.ask`, and for counting and "when" the
+    a question about a place, or a category the loaded model was not trained on), each
+    object's template answered by `ServiceContext.ask`, and for counting and "when" the
     answer's instances and sightings read off the memory the answer came from (asked again,
-    up to ``tries`` times, while an ingest moves the memory on meanwhile; 503 beyond)."""
+    up to ``tries`` times, while an ingest moves the memory on meanwhile; 503 beyond). A
+    question naming a room keeps the answer's cells in the rooms of that type (`room_map`);
+    room_of names the rooms of the answer, room_contents what the rooms of a type hold. A room
+    type the map does not have is an empty answer with its ``reason``, not an error: the
+    question is well formed, and the tour may not have seen that room yet."""
     t0 = time.perf_counter()
     parsed = parse_question(req.question)
-    if parsed.kind in (QuestionKind.ROOM_OF, QuestionKind.ROOM_CONTENTS) or parsed.room:
-        raise RoomsNotSupported(req.question)
+    if parsed.kind is QuestionKind.ROOM_CONTENTS:
+        return _room_contents(ctx, tour_id, req, parsed.type, str(parsed.room), t0)
     if len(parsed.categories) > MAX_OBJECTS:
         raise QuestionError(
             f"{req.question!r} asks about {len(parsed.categories)} objects; at most "
@@ -273,11 +275,20 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
             break
     else:
         raise Busy(f"the memory of tour {tour_id!r} changed while {tries} tries were answered")
-    first = subs[0]
     update: dict = {
-        "question": req.question, "parsed": Parsed(type=parsed.type, category=parsed.category),
+        "question": req.question,
+        "parsed": Parsed(type=parsed.type, category=parsed.category, room=parsed.room),
         "kind": parsed.kind, "categories": list(parsed.categories), "templates": templates,
     }  # fmt: skip
+    if parsed.room is not None or parsed.kind is QuestionKind.ROOM_OF:
+        rm = room_map(ctx, snap.state)
+        if parsed.room is not None:
+            keep = np.isin(rm.labels, [r.label for r in rm.of_type(parsed.room)])
+            subs = [_restricted(ctx, tour_id, snap.state, a, keep) for a in subs]
+            update["rooms"] = _rooms_answer(rm, parsed.room, rm.of_type(parsed.room))
+        else:
+            update["rooms"] = _room_of(rm, _mask(subs[0].topdown.png_base64))
+    first = subs[0]
     if parsed.kind in (QuestionKind.COUNT, QuestionKind.WHEN):
         mask = _mask(first.topdown.png_base64)
         if parsed.kind is QuestionKind.COUNT:
@@ -293,6 +304,113 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
         ]  # fmt: skip
     update["elapsed_ms"] = round((time.perf_counter() - t0) * 1000.0, 2)
     return first.model_copy(update=update)
+
+
+# -- rooms ------------------------------------------------------------------------------------
+def room_map(ctx: ServiceContext, state: SceneMemory) -> RoomMap:
+    """The rooms of a memory (`models.rooms.segment_rooms` on its observed cells, heights and
+    decoded map), computed once per version of the memory and kept in its ``cache``."""
+    key = (state.temporal.n_frames, state.geom)
+    hit = state.cache.get("rooms")
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    t0 = time.perf_counter()
+    classes = ctx.engine.semantic_map(state)
+    observed = state.observed_map().cpu().numpy()
+    height = state.height_map()[0, 0].float().cpu().numpy()  # (rows, cols) m above the floor
+    rm = segment_rooms(observed, height, classes, state.geom, RoomConfig())
+    state.cache["rooms"] = (key, rm)
+    log.debug("rooms segmented in %.0f ms", 1000 * (time.perf_counter() - t0))
+    return rm
+
+
+def _box(geom: MapGeometry, mask: np.ndarray) -> tuple[CellBox, np.ndarray]:
+    """The bounding box of a non-empty (rows, cols) mask and the mask cut to it."""
+    rows, cols = np.nonzero(mask)
+    r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+    x0, y0 = geom.origin_x + c0 * geom.cell_m, geom.origin_y + r0 * geom.cell_m
+    box = CellBox(row0=r0, row1=r1, col0=c0, col1=c1, min_m=(round(x0, 4), round(y0, 4)),
+                  max_m=(round(x0 + (c1 - c0) * geom.cell_m, 4),
+                         round(y0 + (r1 - r0) * geom.cell_m, 4)))  # fmt: skip
+    return box, mask[r0:r1, c0:c1]
+
+
+def _room_out(rm: RoomMap, room, share: float | None = None) -> RoomOut:
+    box, cut = _box(rm.geom, rm.mask(room))
+    return RoomOut(name=room.name, type=room.type, area_m2=room.area_m2,
+                   centroid_m=room.centroid_m, box=box, png_base64=png_base64(cut),
+                   contents=list(room.contents), share=share)  # fmt: skip
+
+
+def _rooms_answer(rm: RoomMap, room_type: str, rooms: list) -> RoomAnswer:
+    reason = None if rooms else ("no_rooms" if not rm.rooms else "room_type_not_found")
+    cats: dict[str, float] = {}
+    for r in rooms:
+        for c, a in r.contents.items():
+            cats[c] = cats.get(c, 0.0) + a
+    return RoomAnswer(room=room_type, rooms=[_room_out(rm, r) for r in rooms],
+                      contents=sorted(cats, key=lambda c: -cats[c]), found_types=rm.types(),
+                      reason=reason)  # fmt: skip
+
+
+def _room_of(rm: RoomMap, mask: np.ndarray) -> RoomAnswer:
+    """The rooms an object's answer mask lies in (cells in no room count for the nearest)."""
+    found = rm.rooms_of(mask)
+    reason = None
+    if not mask.any():
+        reason = "object_not_found"
+    elif not rm.rooms:
+        reason = "no_rooms"
+    return RoomAnswer(room=None, rooms=[_room_out(rm, r, s) for r, s in found],
+                      contents=list(found[0][0].contents) if found else [],
+                      found_types=rm.types(), reason=reason)  # fmt: skip
+
+
+def _restricted(ctx: ServiceContext, tour_id: str, state: SceneMemory, a: AskResponse,
+                keep: np.ndarray) -> AskResponse:  # fmt: skip
+    """An answer with its top-down mask cut to ``keep`` (the rooms asked about), its
+    instances the regions left; egocentric masks are drawn from the mask that is left."""
+    mask = _mask(a.topdown.png_base64) & keep
+    s, g = ctx.settings, state.geom
+    found = regions(mask, g, s.min_instance_cells, s.max_instances)
+    seen = [ctx.engine.seen_frames(state, r.cells) for r in found]
+    refs = _refs(ctx, tour_id, [f for pair in seen if pair for f in pair])
+    instances = [
+        Instance(centroid_m=r.centroid_m, area_m2=r.area_m2,
+                 first_seen=refs[p[0]] if p else None, last_seen=refs[p[1]] if p else None)
+        for r, p in zip(found, seen, strict=True)
+    ]  # fmt: skip
+    ego = a.egocentric
+    if ego is not None:
+        frames = {e.frame.index for e in ego}
+        got = ctx.store.read_frames_at(tour_id, sorted(frames))
+        ego = [e.model_copy(update={"png_base64": png_base64(
+            ctx.engine.egocentric(mask, got[e.frame.index], g))}) for e in ego]  # fmt: skip
+    topdown = a.topdown.model_copy(update={"png_base64": png_base64(mask)})
+    return a.model_copy(update={"topdown": topdown, "instances": instances, "egocentric": ego})
+
+
+def _room_contents(ctx: ServiceContext, tour_id: str, req: AskRequest, qtype: QuestionType,
+                   room_type: str, t0: float) -> AskResponse:  # fmt: skip
+    """What is in the rooms of a type: their categories and masks (no model answer: the
+    decoded map's categories inside the rooms)."""
+    rec = ctx.store.get(tour_id)  # TourNotFound -> 404
+    snap = ctx.memories.snapshot(tour_id)
+    if snap.frames == 0:
+        raise MemoryEmpty(tour_id, rec.frames)
+    rm = room_map(ctx, snap.state)
+    rooms = rm.of_type(room_type)
+    g = snap.state.geom
+    mask = np.isin(rm.labels, [r.label for r in rooms])
+    return AskResponse(
+        question=req.question, parsed=Parsed(type=qtype, category=None, room=room_type),
+        frames_in_memory=snap.frames,
+        topdown=TopdownMask(origin_m=(g.origin_x, g.origin_y), cell_m=g.cell_m, rows=g.rows,
+                            cols=g.cols, png_base64=png_base64(mask), threshold=ctx.threshold),
+        instances=[], egocentric=None, model=ctx.engine.version,
+        elapsed_ms=round((time.perf_counter() - t0) * 1000.0, 2),
+        kind=QuestionKind.ROOM_CONTENTS, rooms=_rooms_answer(rm, room_type, rooms),
+    )  # fmt: skip
 
 
 def _refs(ctx: ServiceContext, tour_id: str, frames: list[int]) -> dict[int, FrameRef]:

@@ -27,6 +27,8 @@ __all__ = [
     "ObjectAnswer",
     "Parsed",
     "PartAck",
+    "RoomAnswer",
+    "RoomOut",
     "TopdownMask",
     "TourCreate",
     "TourOut",
@@ -125,6 +127,9 @@ class AskRequest(_Strict):
                 {"question": "how many chairs did you see?"},
                 {"question": "when did you last see the settee?"},
                 {"question": "show me the table and the chairs"},
+                {"question": "which room is the bed in?"},
+                {"question": "what is in the kitchen?"},
+                {"question": "where is the sink in the bathroom?"},
             ]
         },
     )
@@ -133,7 +138,8 @@ class AskRequest(_Strict):
         min_length=1, max_length=500,
         description="free phrasing about where things are (docs/api.md, 'Questions'): where "
         "is X, show me / find X, is there an X, how many Xs, when did you (first|last) see X, "
-        "where are X and Y")  # fmt: skip
+        "where are X and Y, which room is X in, what is in the ROOM, where is X in the "
+        "ROOM")  # fmt: skip
     output: OutputSpace = Field(default=OutputSpace.TOPDOWN, strict=False)  # a JSON string
     frames: list[int] | None = Field(
         default=None, description="egocentric: frames to draw the answer in (default: where "
@@ -142,7 +148,10 @@ class AskRequest(_Strict):
 
 class Parsed(_Strict):
     type: QuestionType
-    category: str
+    category: str | None = Field(description="the (first) object; null for 'what is in the "
+                                 "kitchen?'")  # fmt: skip
+    room: str | None = Field(default=None, description="the room type the question names "
+                             "(storage.conventions ROOMS), if any")  # fmt: skip
 
 
 class TopdownMask(MapPlacement):
@@ -217,6 +226,41 @@ class WhenAnswer(_Strict):
                         "observation bits, models.temporal)")  # fmt: skip
 
 
+class RoomOut(_Strict):
+    """A room of the memory's map (models.rooms: free space cut at door-wide constrictions,
+    typed from the categories decoded in it)."""
+
+    name: str = Field(examples=["bedroom 2"], description="its type, numbered when the map "
+                      "has several of that type; 'room N' when untyped")  # fmt: skip
+    type: str | None = Field(description="living_room, bedroom, kitchen, bathroom, office or "
+                             "hall; null when nothing in it tells")  # fmt: skip
+    area_m2: float
+    centroid_m: tuple[float, float] = Field(description="world x, y in metres")
+    box: CellBox
+    png_base64: str = Field(description="PNG, 0/255, of the room's cells in its box "
+                            "(row r = map row box.row0 + r)")  # fmt: skip
+    contents: list[str] = Field(description="the categories decoded in the room, largest "
+                                "area first")  # fmt: skip
+    share: float | None = Field(default=None, description="room_of: the share of the "
+                                "object's answer cells in this room")  # fmt: skip
+
+
+class RoomAnswer(_Strict):
+    room: str | None = Field(description="the room type asked about (room_contents, or a "
+                             "where-question narrowed to a room); null for room_of")  # fmt: skip
+    rooms: list[RoomOut] = Field(description="room_of: the rooms the object's answer lies "
+                                 "in, largest share first; otherwise the rooms of the type "
+                                 "asked about")  # fmt: skip
+    contents: list[str] = Field(description="room_contents: the categories decoded in those "
+                                "rooms; room_of: those of the object's first room")  # fmt: skip
+    found_types: list[str] = Field(description="the room types the memory's map has")
+    reason: str | None = Field(
+        default=None, description="why the answer is empty (a 200, as a where-question "
+        "about something not seen): no_rooms (no room in the map yet), room_type_not_found "
+        "(no room of the type asked about), object_not_found (room_of: an empty answer "
+        "mask)")  # fmt: skip
+
+
 class ObjectAnswer(_Strict):
     category: str
     template: str = Field(description="the question the model answered for this object")
@@ -240,7 +284,8 @@ class AskResponse(_Strict):
     kind: QuestionKind = Field(
         default=QuestionKind.WHERE,
         description="what the question asks: where (a mask), count, when, several (one mask "
-        "per object)")  # fmt: skip
+        "per object), room_of (which room an object is in), room_contents (what a room "
+        "holds; topdown is the rooms' cells)")  # fmt: skip
     categories: list[str] = Field(default_factory=list,
                                   description="every object asked about, in order")  # fmt: skip
     templates: list[str] = Field(
@@ -251,6 +296,10 @@ class AskResponse(_Strict):
                                     "stamps at which the answer was seen")  # fmt: skip
     objects: list[ObjectAnswer] | None = Field(
         default=None, description="kind several: each object's answer, in order")
+    rooms: RoomAnswer | None = Field(
+        default=None, description="room_of, room_contents, and any question naming a room "
+        "('the sink in the bathroom': the answer masks keep only the cells in rooms of "
+        "that type)")  # fmt: skip
 
 
 class ErrorBody(_Strict):
