@@ -177,6 +177,7 @@ def test_a_perfect_predictor_scores_one_through_a_shifted_grid(tiny_tour) -> Non
     assert ego and np.mean([e.recall for e in ego]) > 0.5 and np.mean([e.iou for e in ego]) > 0.3
 
 
+@pytest.mark.slow
 def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
     """test that the result has every method with top-down, egocentric and per-type metrics in
     [0, 1], standard errors, counts and timings, and serialises as strict JSON."""
@@ -233,6 +234,7 @@ def test_evaluate_skips_methods_without_weights(tiny_tour, tmp_path) -> None:
     assert r["methods"]["Ours+temporal"]["topdown"]["n"] == r["questions"]
 
 
+@pytest.mark.slow
 def test_pose_noise_changes_the_memory_not_the_truth(tiny_tour, tiny_result) -> None:
     """test that --pose-noise builds the memory from noisy poses (other answers, same
     questions and ground truth) and is recorded in the result."""
@@ -248,6 +250,7 @@ def test_pose_noise_changes_the_memory_not_the_truth(tiny_tour, tiny_result) -> 
     assert a != b  # the noisy memory answers differently
 
 
+@pytest.mark.slow
 def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, tmp_path) -> None:
     """test that evaluate_tour's sweep gives each method's top-down IoU per question at each
     threshold, and that write_thresholds stores them where the loaders read them."""
@@ -273,6 +276,7 @@ def test_a_threshold_sweep_scores_every_threshold_from_one_ingestion(tiny_tour, 
     assert json.loads((tmp_path / "pipeline.json").read_text())["answer_threshold"] == 0.7
 
 
+@pytest.mark.slow
 def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(
     tiny_tour, tmp_path
 ) -> None:
@@ -304,6 +308,7 @@ def test_the_blend_sweep_scores_decoder_prior_heads_and_writes_their_weight(
     assert torch.equal(LingUNet.from_checkpoint(tmp_path / "lingunet.safetensors").prior_mix, mix)
 
 
+@pytest.mark.slow
 def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(
     tiny_tour, tmp_path
 ) -> None:
@@ -343,6 +348,7 @@ def test_the_timing_sweep_scores_the_temporal_head_and_writes_its_weight(
     assert Pipeline.from_dir(tmp_path / "w").uses_timing
 
 
+@pytest.mark.slow
 def test_the_class_weight_fit_scores_as_evaluate_does_and_is_written(tiny_tour, tmp_path) -> None:
     """test that the class-weight fit scores a weighting exactly as `evaluate`'s own sweep
     scores the head with those weights set (a memory keeping class evidence, a decoder-prior
@@ -393,6 +399,7 @@ def test_the_class_weight_fit_scores_as_evaluate_does_and_is_written(tiny_tour, 
     assert Pipeline.from_dir(tmp_path / "w").cfg.class_weights == tuple(w)
 
 
+@pytest.mark.slow
 def test_the_spatial_prior_fit_scores_as_evaluate_does_and_is_written(tiny_tour, tmp_path) -> None:
     """test that a spatial prior is scored by the fit exactly as `evaluate`'s sweep scores the
     head with it set (with class weights too), that it moves the spatial questions' answers
@@ -450,6 +457,7 @@ def test_the_spatial_prior_fit_scores_as_evaluate_does_and_is_written(tiny_tour,
     assert Pipeline.from_dir(tmp_path).cfg.spatial_prior == 2.5
 
 
+@pytest.mark.slow
 def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(
     tiny_tour, tmp_path
 ) -> None:
@@ -490,6 +498,7 @@ def test_calibrate_picks_an_egocentric_threshold_that_evaluate_then_uses(
     assert main(["eval", "--houses", "1", "--egocentric-threshold", "1.5"]) == 2  # a sentence
 
 
+@pytest.mark.slow
 def test_the_ceilings_match_the_ground_truth_and_egosemseg_fed_true_classes(tiny_tour) -> None:
     """test that `emqa ceilings` scores the ground-truth map's category cells as computed here,
     and that its latest-frame projection of the true pixel classes equals EgoSemSegMap fed

@@ -24,6 +24,7 @@ def result(tmp_path_factory):
 
 
 @pytest.mark.parametrize("method", sorted(MIN_TOPDOWN_IOU))
+@pytest.mark.slow
 def test_shipped_weights_reach_the_stated_iou(result, method):
     """test that the shipped weights reach the stated top-down IoU on two held-out houses."""
     got = result["methods"][method]["topdown"]["iou"]

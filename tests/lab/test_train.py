@@ -60,6 +60,7 @@ def test_recolouring_changes_only_the_chosen_categories_pixels_within_range() ->
     assert main(["train", "--data", "nowhere", "--encoder-recolour", "1.5"]) == 2
 
 
+@pytest.mark.slow
 def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     """test that `emqa train` runs every stage on tiny generated tours, writes a weights folder
     the pipeline and the evaluator load (with calibrated thresholds), and skips finished
@@ -128,6 +129,7 @@ def test_the_whole_recipe_runs_resumes_and_loads(tmp_path) -> None:
     assert SceneMemoryModel.from_checkpoint(out / "memory.safetensors").context is None
 
 
+@pytest.mark.slow
 def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
     """test that `emqa train --stage encoder --encoder-height` writes an encoder with the
     height input, and that the later stages' features of a short tour come from it (depth
@@ -170,6 +172,7 @@ def test_the_encoder_stage_with_the_height_input(tmp_path) -> None:
     assert main(["train", "--data", "nowhere", "--encoder-lr", "0"]) == 2
 
 
+@pytest.mark.slow
 def test_the_features_projected_finer_from_the_memory_stage_on(tmp_path) -> None:
     """test that `emqa train --feat-upsample 4` writes the factor into the trained encoder's
     config (its tensors unchanged) and the record, that the memory stage then builds its

@@ -7,6 +7,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from models.pipeline import Pipeline
@@ -38,6 +39,7 @@ def test_synthetic_memory_is_on_the_int8_grid_and_answers() -> None:
     assert probs.shape == (1, 64, 64) and (probs[0][~state.observed_map()] == 0).all()
 
 
+@pytest.mark.slow
 def test_ask_and_memory_figures(tmp_path) -> None:
     pipe = _pipe()
     out = bench_ask(pipe, (48, 64), reps=3)
@@ -51,6 +53,7 @@ def test_ask_and_memory_figures(tmp_path) -> None:
     assert 0 < mem["disk"] < mem["ram"]
 
 
+@pytest.mark.slow
 def test_ingest_stages_and_plots(tour, tmp_path) -> None:
     pipe = _pipe()
     frames = [f for p in tour.parts for f in read_frames(p)][:20]

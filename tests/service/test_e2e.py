@@ -10,6 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+import pytest
 
 from service._local_server import local_server
 from service.settings import DEFAULT_WEIGHTS_DIR
@@ -63,6 +64,7 @@ def _some_of_each_type(questions: list[dict], n: int) -> list[dict]:
     return out
 
 
+@pytest.mark.slow
 def test_a_tour_in_parts_answers_the_same_after_a_restart(tmp_path, tour):
     """test that a tour streamed in parts to the real server answers its ground-truth
     questions, and answers them identically after a restart without re-ingesting."""

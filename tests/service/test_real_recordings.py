@@ -77,6 +77,7 @@ def trained(tmp_path_factory) -> Settings:
     return Settings(data_dir=tmp_path_factory.mktemp("real-data") / "data")
 
 
+@pytest.mark.slow
 def test_the_real_cabinet_is_imported_asked_and_answered(imported, trained) -> None:
     """test that fr3_cabinet imported with up=auto (its floor within 5° of the motion capture's
     +z) ingests over HTTP with every frame in memory, keeps its up under up=auto again, and

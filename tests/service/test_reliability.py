@@ -28,6 +28,7 @@ def test_crash_points_fire_only_when_the_environment_names_them(monkeypatch):
     crash_point("part:fsynced")  # the first of a million hits: still alive
 
 
+@pytest.mark.slow
 def test_kill_9_during_ingest_loses_no_acknowledged_frame(tmp_path, parts):
     """test that after a SIGKILL at write steps (after the index commit, mid upload chunk,
     after the last memory's save) and at a random time, every acknowledged part is there byte
@@ -45,6 +46,7 @@ def test_kill_9_during_ingest_loses_no_acknowledged_frame(tmp_path, parts):
     assert all(row["resumed_frames"] == sum(parts.frames) for row in rows)
 
 
+@pytest.mark.slow
 def test_cut_flipped_and_bomb_parts(tmp_path, parts):
     """test that a part cut at every record boundary reads back exactly the messages of its
     complete chunks, that bit flips in chunks never change messages silently, and that
@@ -63,6 +65,7 @@ def test_cut_flipped_and_bomb_parts(tmp_path, parts):
         assert row["peak_rss_growth_mib"] < 64, (name, row)
 
 
+@pytest.mark.slow
 def test_schemathesis_authenticated_finds_no_server_error(tmp_path, parts):
     """test that schemathesis with a tenant's bearer key, drawing ids of real tours, finds no
     5xx and no response off the OpenAPI document, and reaches the ask handler."""
@@ -82,6 +85,7 @@ def test_schemathesis_authenticated_finds_no_server_error(tmp_path, parts):
 
 @pytest.mark.skipif(not (DEFAULT_WEIGHTS_DIR / "pipeline.json").is_file(),
                     reason="no shipped weights")  # fmt: skip
+@pytest.mark.slow
 def test_32_clients_asking_and_uploading_get_no_errors(tmp_path):
     """test that 32 concurrent clients mixing asks and part uploads against the server with
     the shipped weights get only expected answers (503s honoured through Retry-After)."""
@@ -97,6 +101,7 @@ def test_32_clients_asking_and_uploading_get_no_errors(tmp_path):
     assert r["ask"]["n"] > 0 and r["upload"]["n"] > 0, r
 
 
+@pytest.mark.slow
 def test_slow_clients_are_cut_at_the_header_timeout(tmp_path):
     """test that connections sending headers a byte at a time, or nothing, are closed (408)
     at the header timeout while others are served, and that a request whose headers arrive in

@@ -17,6 +17,7 @@ from service._local_server import local_server
 EXAMPLES = int(os.environ.get("EMQA_SCHEMATHESIS_EXAMPLES", "8"))
 
 
+@pytest.mark.slow
 def test_no_server_errors_and_responses_as_documented(tmp_path: Path) -> None:
     exe = shutil.which("schemathesis")
     if exe is None:

@@ -38,6 +38,7 @@ def _need_browser():
     return sync_playwright
 
 
+@pytest.mark.slow
 def test_upload_ask_and_see_the_answer_in_the_browser(tmp_path: Path) -> None:
     sync_playwright = _need_browser()
     shots = Path(os.environ.get("EMQA_SCREENSHOTS", tmp_path / "shots"))

@@ -31,12 +31,14 @@ def all_worlds():
     return [generate_world(seed, "train", ALL) for seed in range(10)]
 
 
+@pytest.mark.slow
 def test_every_added_category_is_placed_in_several_houses(all_worlds):
     """test that across 10 houses each of the 18 added categories is in at least 2 of them."""
     houses = Counter(c for w in all_worlds for c in {p.category for p in w.placements})
     assert {c: houses[c] for c in ADDED if houses[c] < 2} == {}
 
 
+@pytest.mark.slow
 def test_extras_leave_the_papers_furniture_in_place(all_worlds):
     """test that a world with the 30 categories keeps the paper's furniture of its seed, where
     the default world has it, and numbers the new instances after it."""
@@ -50,6 +52,7 @@ def test_extras_leave_the_papers_furniture_in_place(all_worlds):
         assert ids == list(range(n + 1, len(w.placements) + 1))
 
 
+@pytest.mark.slow
 def test_the_tour_walks_over_rugs_and_round_door_leaves(all_worlds):
     """test that rugs and wall pieces do not block the tour, and door leaves and floor pieces
     do, while every house is still toured."""

@@ -70,7 +70,9 @@ def _write(kind: str, frames, path: Path, **kw) -> Path:
     return (write_foxglove if kind == "fox" else write_ros2)(frames, path, **kw)
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+# the first variant in the fast lane, every one in the whole suite
+@pytest.mark.parametrize("variant", [v if i == 0 else pytest.param(v, marks=pytest.mark.slow)
+                                     for i, v in enumerate(VARIANTS)])  # fmt: skip
 def test_each_recording_reads_to_the_same_frames_memory_and_answers(
     source, reference, tmp_path, variant
 ) -> None:
