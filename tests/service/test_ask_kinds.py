@@ -1,6 +1,6 @@
 """The kinds of answers through TestClient: free phrasing answered as its template, counting,
-"when", several objects, and the 422s (unknown object, not a question, rooms, a category the
-loaded model does not know)."""
+"when", several objects, the rooms (which room, what is in a room, where in a room), and the
+errors (unknown object, not a question, a category the loaded model does not know)."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def test_free_phrasing_is_answered_as_its_template(client, ready):
     templ = _ask(client, ready, "where did you see the sofa?")
     assert free["question"] == "Where's the couch?" and free["kind"] == "where"
     assert free["templates"] == ["where did you see the sofa?"] == templ["templates"]
-    assert free["parsed"] == {"type": "spatial", "category": "sofa"}
+    assert free["parsed"] == {"type": "spatial", "category": "sofa", "room": None}
     assert free["topdown"] == templ["topdown"] and free["instances"] == templ["instances"]
     assert free["count"] is None and free["when"] is None and free["objects"] is None
 
@@ -121,9 +121,9 @@ def test_several_objects_get_one_answer_each(client, ready):
         ("where's the tap?", "unknown_object", "unknown object 'tap'"),
         ("what colour is the sofa?", "not_a_question", "cannot parse"),
         ("how many chairs and tables did you see?", "one_object", "one object at a time"),
-        ("which room is the bed in?", "rooms_not_supported", "room questions are not supported"),
-        ("what is in the kitchen?", "rooms_not_supported", "room questions are not supported"),
-        ("where is the sink in the bathroom?", "rooms_not_supported", "not supported yet"),
+        ("which room is the tap in?", "unknown_object", "unknown object 'tap'"),
+        ("what is in the garage?", "not_a_question", "cannot parse"),
+        ("what is in the kitchen and the bedroom?", "not_a_question", "names 2 rooms"),
         (
             "where are the bed, the sofa, the chair, the table, the lamp, the tv, the rug, the "
             "clock and the bin?",
@@ -167,7 +167,106 @@ def test_openapi_documents_the_new_answer_fields(client):
     """test that the OpenAPI schema describes each field the answer kinds add."""
     schemas = client.get("/openapi.json").json()["components"]["schemas"]
     props = schemas["AskResponse"]["properties"]
-    for name in ("kind", "categories", "templates", "count", "when", "objects"):
+    for name in ("kind", "categories", "templates", "count", "when", "objects", "rooms"):
         assert props[name].get("description"), name
-    for model in ("CountAnswer", "CountedInstance", "WhenAnswer", "FrameSpan", "ObjectAnswer"):
+    for model in ("CountAnswer", "CountedInstance", "WhenAnswer", "FrameSpan", "ObjectAnswer",
+                  "RoomAnswer", "RoomOut"):  # fmt: skip
         assert model in schemas
+    for name in ("rooms", "contents", "found_types", "reason"):
+        assert schemas["RoomAnswer"]["properties"][name].get("description"), name
+
+
+# -- rooms: the whole fixture tour (48 frames) sees one room; the untrained test model decodes
+# every observed cell as class 3 (bed), so its one room is a bedroom holding a bed ------------
+@pytest.fixture
+def whole(client, tour) -> str:
+    tour_id = create_with_parts(client, tour.parts)
+    wait_ready(client, tour_id)
+    return tour_id
+
+
+def _room_masks(ans: dict) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(the answer's top-down mask, each answer room's mask on the whole map)."""
+    td = ans["topdown"]
+    out = []
+    for room in ans["rooms"]["rooms"]:
+        b, m = room["box"], np.zeros((td["rows"], td["cols"]), bool)
+        own = _png(room["png_base64"]) > 0
+        assert own.shape == (b["row1"] - b["row0"], b["col1"] - b["col0"]) and own.any()
+        m[b["row0"] : b["row1"], b["col0"] : b["col1"]] = own
+        out.append(m)
+    return _png(td["png_base64"]) > 0, out
+
+
+def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
+    """test that 'which room is the bed in?' answers the bed's own mask and the rooms it lies
+    in, largest share first, the shares summing to one, with the first room's contents."""
+    ans = _ask(client, whole, "which room is the bed in?")
+    plain = _ask(client, whole, "where did you see the bed?")
+    assert ans["kind"] == "room_of" and ans["templates"] == ["where did you see the bed?"]
+    assert ans["parsed"] == {"type": "spatial", "category": "bed", "room": None}
+    assert ans["topdown"] == plain["topdown"] and ans["instances"] == plain["instances"]
+    rooms = ans["rooms"]
+    assert rooms["room"] is None and rooms["reason"] is None
+    assert rooms["found_types"] == ["bedroom"]
+    assert [r["name"] for r in rooms["rooms"]] == ["bedroom"]
+    shares = [r["share"] for r in rooms["rooms"]]
+    assert shares == sorted(shares, reverse=True) and sum(shares) == pytest.approx(1.0, abs=1e-3)
+    assert rooms["contents"] == rooms["rooms"][0]["contents"] == ["bed"]
+
+
+def test_room_contents_lists_what_the_rooms_of_a_type_hold(client, whole):
+    """test that 'what is in the bedroom?' answers the bedrooms with their masks (the answer's
+    top-down mask is their union) and the categories decoded in them."""
+    ans = _ask(client, whole, "What's in the bedroom?")
+    assert ans["kind"] == "room_contents" and ans["templates"] == [] and ans["categories"] == []
+    assert ans["parsed"] == {"type": "spatial", "category": None, "room": "bedroom"}
+    rooms = ans["rooms"]
+    assert (rooms["room"], rooms["reason"], rooms["contents"]) == ("bedroom", None, ["bed"])
+    assert [r["type"] for r in rooms["rooms"]] == ["bedroom"]
+    mask, masks = _room_masks(ans)
+    assert (mask == np.logical_or.reduce(masks)).all()
+    cell = ans["topdown"]["cell_m"]
+    assert rooms["rooms"][0]["area_m2"] == pytest.approx(masks[0].sum() * cell * cell, rel=1e-3)
+    assert ans["instances"] == [] and ans["frames_in_memory"] == 48
+
+
+def test_a_where_question_in_a_room_keeps_the_answer_in_rooms_of_that_type(client, whole):
+    """test that 'where is the bed in the bedroom?' is the bed's answer cut to the bedroom,
+    and that in a room type the map lacks it is an empty 200 with its reason."""
+    plain = _png(_ask(client, whole, "where is the bed?")["topdown"]["png_base64"]) > 0
+    room = _room_masks(_ask(client, whole, "what is in the bedroom?"))[1][0]
+    ans = _ask(client, whole, "where is the bed in the bedroom?")
+    assert ans["kind"] == "where" and ans["parsed"]["room"] == "bedroom"
+    mask = _png(ans["topdown"]["png_base64"]) > 0
+    assert (mask == (plain & room)).all() and mask.any() and (plain & ~room).any()
+    cell = ans["topdown"]["cell_m"]
+    assert sum(i["area_m2"] for i in ans["instances"]) <= mask.sum() * cell * cell + 1e-6
+    none = _ask(client, whole, "where is the bed in the kitchen?")
+    assert not (_png(none["topdown"]["png_base64"]) > 0).any() and none["instances"] == []
+    assert none["rooms"]["reason"] == "room_type_not_found"
+    assert none["rooms"]["found_types"] == ["bedroom"]
+
+
+def test_a_room_type_the_map_lacks_is_an_empty_answer_with_a_reason(client, whole, ready):
+    """test that a room type the segmentation did not find is a 200 with no rooms and the
+    reason room_type_not_found, and that a memory with no room yet says no_rooms."""
+    ans = _ask(client, whole, "what is in the kitchen?")
+    assert ans["rooms"]["rooms"] == [] and ans["rooms"]["contents"] == []
+    assert ans["rooms"]["reason"] == "room_type_not_found"
+    assert not (_png(ans["topdown"]["png_base64"]) > 0).any()
+    few = _ask(client, ready, "what is in the bedroom?")  # 16 frames: no room's core seen
+    assert few["rooms"]["reason"] == "no_rooms" and few["rooms"]["found_types"] == []
+    assert _ask(client, ready, "which room is the bed in?")["rooms"]["reason"] in (
+        "no_rooms", "object_not_found")  # fmt: skip
+
+
+def test_room_questions_about_an_empty_or_unknown_tour_are_refused(client):
+    """test that a room question about a tour with no frames is a 409 and about a tour that
+    does not exist a 404."""
+    tour_id = client.post("/tours", json={"name": "empty"}).json()["id"]
+    assert _ask(client, tour_id, "what is in the kitchen?", status=409)["error"] == "MemoryEmpty"
+    assert _ask(client, tour_id, "which room is the bed in?", status=409)["error"] == (
+        "MemoryEmpty")  # fmt: skip
+    assert _ask(client, "0123456789abcdef", "what is in the kitchen?", status=404)["error"] == (
+        "TourNotFound")  # fmt: skip
