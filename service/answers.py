@@ -277,7 +277,7 @@ def ask(ctx: ServiceContext, tour_id: str, req: AskRequest, tries: int = 3) -> A
         raise Busy(f"the memory of tour {tour_id!r} changed while {tries} tries were answered")
     update: dict = {
         "question": req.question,
-        "parsed": Parsed(type=parsed.type, category=parsed.category, room=parsed.room),
+        "parsed": Parsed(type=parsed.type, category=parsed.category),
         "kind": parsed.kind, "categories": list(parsed.categories), "templates": templates,
     }  # fmt: skip
     if parsed.room is not None or parsed.kind is QuestionKind.ROOM_OF:
@@ -403,7 +403,7 @@ def _room_contents(ctx: ServiceContext, tour_id: str, req: AskRequest, qtype: Qu
     g = snap.state.geom
     mask = np.isin(rm.labels, [r.label for r in rooms])
     return AskResponse(
-        question=req.question, parsed=Parsed(type=qtype, category=None, room=room_type),
+        question=req.question, parsed=Parsed(type=qtype, category=None),
         frames_in_memory=snap.frames,
         topdown=TopdownMask(origin_m=(g.origin_x, g.origin_y), cell_m=g.cell_m, rows=g.rows,
                             cols=g.cols, png_base64=png_base64(mask), threshold=ctx.threshold),

@@ -149,9 +149,7 @@ class AskRequest(_Strict):
 class Parsed(_Strict):
     type: QuestionType
     category: str | None = Field(description="the (first) object; null for 'what is in the "
-                                 "kitchen?'")  # fmt: skip
-    room: str | None = Field(default=None, description="the room type the question names "
-                             "(storage.conventions ROOMS), if any")  # fmt: skip
+                                 "kitchen?' (the room it names is in rooms.room)")  # fmt: skip
 
 
 class TopdownMask(MapPlacement):

@@ -45,7 +45,7 @@ def test_free_phrasing_is_answered_as_its_template(client, ready):
     templ = _ask(client, ready, "where did you see the sofa?")
     assert free["question"] == "Where's the couch?" and free["kind"] == "where"
     assert free["templates"] == ["where did you see the sofa?"] == templ["templates"]
-    assert free["parsed"] == {"type": "spatial", "category": "sofa", "room": None}
+    assert free["parsed"] == {"type": "spatial", "category": "sofa"}
     assert free["topdown"] == templ["topdown"] and free["instances"] == templ["instances"]
     assert free["count"] is None and free["when"] is None and free["objects"] is None
 
@@ -204,7 +204,7 @@ def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
     ans = _ask(client, whole, "which room is the bed in?")
     plain = _ask(client, whole, "where did you see the bed?")
     assert ans["kind"] == "room_of" and ans["templates"] == ["where did you see the bed?"]
-    assert ans["parsed"] == {"type": "spatial", "category": "bed", "room": None}
+    assert ans["parsed"] == {"type": "spatial", "category": "bed"}
     assert ans["topdown"] == plain["topdown"] and ans["instances"] == plain["instances"]
     rooms = ans["rooms"]
     assert rooms["room"] is None and rooms["reason"] is None
@@ -220,7 +220,7 @@ def test_room_contents_lists_what_the_rooms_of_a_type_hold(client, whole):
     top-down mask is their union) and the categories decoded in them."""
     ans = _ask(client, whole, "What's in the bedroom?")
     assert ans["kind"] == "room_contents" and ans["templates"] == [] and ans["categories"] == []
-    assert ans["parsed"] == {"type": "spatial", "category": None, "room": "bedroom"}
+    assert ans["parsed"] == {"type": "spatial", "category": None}
     rooms = ans["rooms"]
     assert (rooms["room"], rooms["reason"], rooms["contents"]) == ("bedroom", None, ["bed"])
     assert [r["type"] for r in rooms["rooms"]] == ["bedroom"]
@@ -237,7 +237,7 @@ def test_a_where_question_in_a_room_keeps_the_answer_in_rooms_of_that_type(clien
     plain = _png(_ask(client, whole, "where is the bed?")["topdown"]["png_base64"]) > 0
     room = _room_masks(_ask(client, whole, "what is in the bedroom?"))[1][0]
     ans = _ask(client, whole, "where is the bed in the bedroom?")
-    assert ans["kind"] == "where" and ans["parsed"]["room"] == "bedroom"
+    assert ans["kind"] == "where" and ans["rooms"]["room"] == "bedroom"
     mask = _png(ans["topdown"]["png_base64"]) > 0
     assert (mask == (plain & room)).all() and mask.any() and (plain & ~room).any()
     cell = ans["topdown"]["cell_m"]
