@@ -108,6 +108,7 @@ def test_missing_real_folder_exits_2(tmp_path: Path, capsys) -> None:
 
 
 @needs_real
+@pytest.mark.slow
 def test_eval_real_on_fr3_cabinet(tmp_path: Path, capsys) -> None:
     """test that emqa eval real on fr3_cabinet imports, ingests, asks and prints the table, and
     writes the same figures as JSON"""

@@ -60,6 +60,7 @@ def test_a_file_that_is_not_a_recipe_is_refused(tmp_path) -> None:
         load_recipe(tmp_path / "r.json")
 
 
+@pytest.mark.slow
 def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_path) -> None:
     """test that a recipe writes its tours, trains its stages into weights that load, records
     itself (name, sha256, content) in train_log.json, resumes without redoing anything, and
