@@ -134,29 +134,34 @@ class RoomMap:
         found = {r.type for r in self.rooms}
         return [t for t in ROOMS if t in found]
 
-    def nearest(self) -> np.ndarray:
+    def nearest(self, within_m: float) -> np.ndarray:
         """(rows, cols) int32 the label of the nearest room cell (Euclidean) for every cell
-        (0 everywhere for a map without rooms): what a wardrobe against a wall, cut from the
-        space as structure, is nearest to."""
+        at most ``within_m`` from a room, 0 farther (and everywhere for a map without
+        rooms): a wardrobe against a wall, cut from the space as structure, is in the room
+        it stands against; the floor of a room seen only through a door is in none."""
         if not self.rooms:
             return np.zeros_like(self.labels)
         outside = (self.labels == 0).astype(np.uint8)
-        _, idx = cv2.distanceTransformWithLabels(outside, cv2.DIST_L2, 5,
-                                                 labelType=cv2.DIST_LABEL_PIXEL)  # fmt: skip
+        dist, idx = cv2.distanceTransformWithLabels(outside, cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)  # fmt: skip
         # idx numbers the zero pixels (room cells) 1.. in row-major order
         zero_labels = self.labels[outside == 0]
-        return zero_labels[idx - 1].astype(np.int32)
+        near = zero_labels[idx - 1].astype(np.int32)
+        near[dist * self.geom.cell_m > within_m] = 0
+        return near
 
-    def rooms_of(self, mask: np.ndarray) -> list[tuple[Room, float]]:
+    def rooms_of(self, mask: np.ndarray, within_m: float = 0.6) -> list[tuple[Room, float]]:
         """The rooms a (rows, cols) mask lies in, with the share of its cells in each (cells
-        in no room count for their nearest room), largest share first."""
+        in no room count for the nearest room within ``within_m``, the depth of a wardrobe
+        or a bookcase against a wall), largest share first; cells farther from every room
+        are in none (the shares then sum to less than 1)."""
         cells = mask.astype(bool)
         n = int(cells.sum())
         if n == 0 or not self.rooms:
             return []
         lab = self.labels[cells]
         if (lab == 0).any():
-            lab = np.where(lab == 0, self.nearest()[cells], lab)
+            lab = np.where(lab == 0, self.nearest(within_m)[cells], lab)
         counts = np.bincount(lab, minlength=len(self.rooms) + 1)[1:]
         order = np.argsort(-counts, kind="stable")
         return [(self.rooms[i], round(float(counts[i]) / n, 4)) for i in order if counts[i]]

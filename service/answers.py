@@ -354,13 +354,16 @@ def _rooms_answer(rm: RoomMap, room_type: str, rooms: list) -> RoomAnswer:
 
 
 def _room_of(rm: RoomMap, mask: np.ndarray) -> RoomAnswer:
-    """The rooms an object's answer mask lies in (cells in no room count for the nearest)."""
+    """The rooms an object's answer mask lies in (`RoomMap.rooms_of`: cells in no room count
+    for a room within 0.6 m of them)."""
     found = rm.rooms_of(mask)
     reason = None
     if not mask.any():
         reason = "object_not_found"
     elif not rm.rooms:
         reason = "no_rooms"
+    elif not found:
+        reason = "outside_rooms"
     return RoomAnswer(room=None, rooms=[_room_out(rm, r, s) for r, s in found],
                       contents=list(found[0][0].contents) if found else [],
                       found_types=rm.types(), reason=reason)  # fmt: skip

@@ -239,8 +239,10 @@ class RoomOut(_Strict):
                             "(row r = map row box.row0 + r)")  # fmt: skip
     contents: list[str] = Field(description="the categories decoded in the room, largest "
                                 "area first")  # fmt: skip
-    share: float | None = Field(default=None, description="room_of: the share of the "
-                                "object's answer cells in this room")  # fmt: skip
+    share: float | None = Field(
+        default=None, description="room_of: the share of the object's answer cells in this "
+        "room (or within 0.6 m of it); the shares sum to less than 1 when some lie in no "
+        "room")  # fmt: skip
 
 
 class RoomAnswer(_Strict):
@@ -256,7 +258,8 @@ class RoomAnswer(_Strict):
         default=None, description="why the answer is empty (a 200, as a where-question "
         "about something not seen): no_rooms (no room in the map yet), room_type_not_found "
         "(no room of the type asked about), object_not_found (room_of: an empty answer "
-        "mask)")  # fmt: skip
+        "mask), outside_rooms (room_of: the answer lies in none of the map's rooms, e.g. in "
+        "one seen only through a door)")  # fmt: skip
 
 
 class ObjectAnswer(_Strict):

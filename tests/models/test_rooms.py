@@ -114,6 +114,12 @@ def test_unobserved_space_and_floor_seen_through_a_door_are_no_room():
     lab = rm.labels
     assert not lab[~obs].any()
     assert not lab[:, mid + 20 :].any()  # the strip beyond grow_m is no room's
+    far = np.zeros_like(obs)
+    far[c - 2 : c + 2, mid + 30 : mid + 36] = True  # 1.4 m beyond the wall: in no room
+    assert rm.rooms_of(far) == []
+    near = np.zeros_like(obs)
+    near[c - 2 : c + 2, mid + 12 : mid + 16] = True  # within 0.6 m of the room's last cell
+    assert [(r.label, share) for r, share in rm.rooms_of(near)] == [(1, 1.0)]
 
 
 def test_mismatched_inputs_are_refused():

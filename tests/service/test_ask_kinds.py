@@ -199,8 +199,8 @@ def _room_masks(ans: dict) -> tuple[np.ndarray, list[np.ndarray]]:
 
 
 def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
-    """test that 'which room is the bed in?' answers the bed's own mask and the rooms it lies
-    in, largest share first, the shares summing to one, with the first room's contents."""
+    """test that 'which room is the bed in?' answers the bed's own mask and the room it lies
+    in, with the share of the answer in or near it and the room's contents."""
     ans = _ask(client, whole, "which room is the bed in?")
     plain = _ask(client, whole, "where did you see the bed?")
     assert ans["kind"] == "room_of" and ans["templates"] == ["where did you see the bed?"]
@@ -210,8 +210,13 @@ def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
     assert rooms["room"] is None and rooms["reason"] is None
     assert rooms["found_types"] == ["bedroom"]
     assert [r["name"] for r in rooms["rooms"]] == ["bedroom"]
-    shares = [r["share"] for r in rooms["rooms"]]
-    assert shares == sorted(shares, reverse=True) and sum(shares) == pytest.approx(1.0, abs=1e-3)
+    # one room: its share is the answer's cells in it or within 0.6 m of it
+    mask, (room,) = _room_masks(ans)
+    cell = ans["topdown"]["cell_m"]
+    dist_m = cv2.distanceTransform((~room).astype(np.uint8), cv2.DIST_L2, 5) * cell
+    near = (mask & (dist_m <= 0.6)).sum() / mask.sum()
+    assert 0 < near < 1  # some of the untrained answer is far from the room
+    assert rooms["rooms"][0]["share"] == pytest.approx(near, abs=1e-3)
     assert rooms["contents"] == rooms["rooms"][0]["contents"] == ["bed"]
 
 
