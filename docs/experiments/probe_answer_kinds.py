@@ -5,6 +5,8 @@
 ``answer_kinds_test1000.json``: ``emqa sim tour --seed 1000 --split test --max-frames 300 --out
 test1000.mcap``, then ``probe_answer_kinds.py weights answer_kinds_test1000.json test1000.mcap``
 (the shipped 12-category weights; one held-out house, so a small sample).
+``answer_kinds_test1000_1001.json``: the same with test house 1001 too (``emqa sim tour --seed
+1001 --split test --max-frames 300``), both tours on the command line.
 
 Each tour (a simulator tour file with its ground truth, e.g. ``emqa sim tour --split test``) is
 uploaded to the service in-process (`TestClient`, storage in a temporary folder, the weights'
