@@ -7,8 +7,9 @@ already recorded in ``train_log.json`` are skipped (`lab.train.train`), and a ca
 already recorded is not repeated. ``train_log.json`` keeps the recipe itself and its sha256, so
 a weights folder says exactly which recipe made it.
 
-The form (every key but ``data`` and ``stages`` optional; ``note`` is free text on the choices; ``world`` holds `sim.world.WorldConfig`
-fields, nested configs as objects)::
+The form (every key but ``data`` and ``stages`` optional; ``note`` is free text on the
+choices; ``world`` holds `sim.world.WorldConfig` fields, nested configs as objects; every train
+block's ``world.categories`` sets the models' classes)::
 
     {
       "name": "emqa-30",
@@ -100,6 +101,16 @@ class Recipe:
     text: str = ""  # the recipe file as read, for the training log
 
     @property
+    def num_classes(self) -> int:
+        """The models' classes (void included): every category the train tours label."""
+        from storage.conventions import NUM_CLASSES, PAPER_NUM_CLASSES, CategorySet
+
+        sets = {world_config(d.world).categories for d in self.data if d.split == "train"}
+        if len(sets) != 1:
+            raise RecipeError(f"recipe.data's train blocks label different categories: {sets}")
+        return NUM_CLASSES if sets.pop() is CategorySet.ALL else PAPER_NUM_CLASSES
+
+    @property
     def sha256(self) -> str:
         return hashlib.sha256(self.text.encode()).hexdigest()
 
@@ -157,6 +168,9 @@ def load_recipe(path: str | Path) -> Recipe:
         data.append(spec)
     if not any(d.split == "train" for d in data):
         raise RecipeError("recipe.data has no train block: the stages train on DATA/train")
+    if len({world_config(d.world).categories for d in data}) != 1:
+        raise RecipeError("recipe.data's blocks label different categories (world.categories):"
+                          " the models learn one set")  # fmt: skip
     stages = []
     for i, s in enumerate(top["stages"]):
         where = f"recipe.stages[{i}]"
@@ -282,7 +296,7 @@ def run_recipe(
     if len(set(stage_names)) != len(stage_names):
         raise RecipeError(f"recipe.stages names a stage twice: {stage_names}")
     enc = next((s.options for s in recipe.stages if s.stage == "encoder"), {})
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"num_classes": recipe.num_classes}
     if device != "cpu":
         kwargs["device"] = device
     record = train(data, out, stage_names, {s.stage: s.minutes for s in recipe.stages}, say,

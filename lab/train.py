@@ -45,6 +45,7 @@ from lab.train_memory import train_context, train_height, train_memory
 from lab.train_qa import train_qa
 from models.device import resolve_device
 from models.encoder import RGBDEncoder
+from storage.conventions import PAPER_NUM_CLASSES
 
 __all__ = ["STAGES", "train"]
 
@@ -83,6 +84,7 @@ def train(
     encoder_init: str | Path | None = None,
     encoder_lr: float = 2e-3,
     device: str = "cpu",
+    num_classes: int = PAPER_NUM_CLASSES,
 ) -> dict:
     """Run ``stages`` in order; a stage whose output exists is skipped unless ``restart``.
     ``pose_noise`` (`models.pose_noise`): the memory, qa and egobuffer stages build memories
@@ -93,6 +95,9 @@ def train(
     projected at this many times the network's resolution (4: the frame's full 320x240),
     written into ``encoder.safetensors``'s config before the later stages (the encoder's
     weights do not depend on it; the memory and the heads do, so retrain them).
+    ``num_classes``: a new encoder's classes, void included (13: the paper's categories; 31:
+    every category of `storage.conventions`, for tours made with ``--categories all``); the
+    later stages take the encoder's.
     ``device`` (`models.device.resolve_device`'s forms): where the encoder stage trains; the
     other stages train on the CPU (said when it is another device), their checkpoints the same
     wherever they were made."""
@@ -130,7 +135,8 @@ def train(
         if stage == "encoder":
             init = None if encoder_init is None else Path(encoder_init)
             extra = {"recolour": encoder_recolour, "height_input": encoder_height,
-                     "lr": encoder_lr, "init": init, "device": dev}  # fmt: skip
+                     "lr": encoder_lr, "init": init, "device": dev,
+                     "num_classes": num_classes}  # fmt: skip
         elif dev.type != "cpu":
             say(f"{stage}: on the CPU (only the encoder stage trains on {dev})")
         result = fns[stage](data, out, minutes[stage], say, **extra)

@@ -15,13 +15,13 @@ import torch.nn.functional as F
 from lab._stage import _autocast, _houses, _Stage
 from lab.data import HouseData, load_house, tour_files
 from models.encoder import EncoderConfig, RGBDEncoder
-from storage.conventions import NUM_CLASSES
+from storage.conventions import PAPER_NUM_CLASSES
 
 
 def _seg_iou(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
     """Pixel accuracy and mean IoU over the classes present (void included)."""
     ious = []
-    for c in range(NUM_CLASSES):
+    for c in range(int(max(pred.max(), target.max())) + 1):
         p, t = pred == c, target == c
         union = (p | t).sum()
         if t.any():
@@ -96,14 +96,17 @@ def train_encoder(
     height_input: bool = False,
     init: Path | None = None,
     device: torch.device | str = "cpu",
+    num_classes: int = PAPER_NUM_CLASSES,
 ) -> dict:
     """Segmentation on whole frames run at ``input_scale`` (or random ``crop`` windows);
     ``recolour``: `recolour_categories`' probability (the shipped encoder: 0.5);
     ``height_input``: `EncoderConfig.height_input` (on in the shipped encoder); ``init``: an
     encoder checkpoint to start from (a fine-tune: its configuration, ``height_input``
-    included, and its weights), else a new network. ``device``: where the network trains
-    (the frames are read, cropped and recoloured on the CPU, then moved there in one copy a
-    batch); the checkpoint is written from CPU copies as on the CPU."""
+    included, and its weights), else a new network of ``num_classes`` classes (void
+    included: 13 for the paper's categories, 31 for all of `storage.conventions`).
+    ``device``: where the network trains (the frames are read, cropped and recoloured on the
+    CPU, then moved there in one copy a batch); the checkpoint is written from CPU copies as
+    on the CPU."""
     device = torch.device(device)
     st = _Stage("encoder", out, minutes, say)
     torch.manual_seed(seed)
@@ -118,7 +121,8 @@ def train_encoder(
         # 240x320 frames run at 120x160 with the whole view as context; features at stride 2
         # of that, enlarged bilinearly to 120x160 for the projection
         cfg = EncoderConfig(
-            input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input
+            input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input,
+            num_classes=num_classes,
         )
         model = RGBDEncoder(cfg).train()
     model.to(device)
@@ -132,6 +136,12 @@ def train_encoder(
         house = next(houses)
         if weight is None:
             weight = _class_weights(house.labels, model.config.num_classes)
+        if int(house.labels.max()) >= model.config.num_classes:
+            raise ValueError(
+                f"the training tours label class {int(house.labels.max())}, the encoder has "
+                f"{model.config.num_classes} classes: train with the world's categories "
+                f"(emqa train --categories all for tours made with --categories all)"
+            )
         for _ in range(30):
             idx = rng.choice(len(house), min(batch, len(house)), replace=False)  # short tours
             rgb, depth = house.tensors(idx, height_input)

@@ -130,7 +130,8 @@ def train_memory(
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     # a 5x5 first decoder layer (SMNet: 7x7) halves the decoder's cost on this CPU
-    mcfg = MemoryConfig(feat_dim=encoder.config.feat_dim, first_kernel=5, batch_norm=False)
+    mcfg = MemoryConfig(feat_dim=encoder.config.feat_dim, first_kernel=5, batch_norm=False,
+                        num_classes=encoder.config.num_classes)  # the encoder's categories
     model = SceneMemoryModel(mcfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     mods = {"model": model, "opt": opt}

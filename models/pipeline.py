@@ -58,13 +58,22 @@ from models.projection import (
     project,
 )
 from models.question import (
+    VOCAB,
+    VOCAB_12,
+    QuestionConfig,
     QuestionEncoder,
     QuestionType,
     parse_question,
     question_category_ids,
 )
 from models.temporal import N_SEGMENTS, TemporalState
-from storage.conventions import CELL_M, Intrinsics, MapGeometry, categories_for
+from storage.conventions import (
+    CELL_M,
+    PAPER_NUM_CLASSES,
+    Intrinsics,
+    MapGeometry,
+    categories_for,
+)
 
 __all__ = [
     "CudaPrecision",
@@ -453,7 +462,11 @@ class Pipeline:
         mcfg = memory_cfg or MemoryConfig(feat_dim=enc.config.feat_dim)
         in_ch = cfg.head_channels(mcfg.mem_dim, mcfg.num_classes)
         lcfg = LingUNetConfig(in_channels=in_ch, width=lingunet_width, head_dim=lingunet_width)
-        return cls(enc, SceneMemoryModel(mcfg), LingUNet(lcfg), QuestionEncoder(), cfg,
+        # the words of the categories the memory knows: the paper's 12 need the shipped
+        # vocabulary alone (and draw the same weights as before the vocabulary grew)
+        n_words = VOCAB_12 if mcfg.num_classes == PAPER_NUM_CLASSES else len(VOCAB)
+        question = QuestionEncoder(QuestionConfig(vocab_size=n_words))
+        return cls(enc, SceneMemoryModel(mcfg), LingUNet(lcfg), question, cfg,
                    device=device)  # fmt: skip
 
     @classmethod

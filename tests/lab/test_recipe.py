@@ -15,6 +15,10 @@ def _write(tmp_path, recipe: dict):
     return path
 
 
+def _write_tiny(tmp_path):
+    return _write(tmp_path, _tiny())
+
+
 def _tiny() -> dict:
     return {
         "name": "tiny",
@@ -39,6 +43,11 @@ def _tiny() -> dict:
         ({"world": {"house": {"rooms": 2}}}, "HouseConfig has no fields ['rooms']"),
         ({"calibrate": {"split": "test"}}, "calibrate on val houses"),
         ({"feat_upsample": 3}, "recipe.feat_upsample"),
+        (
+            {"data": [{"split": "train", "houses": 1},
+                      {"split": "val", "houses": 1, "world": {"categories": "all"}}]},
+            "label different categories",
+        ),
     ],
 )
 def test_a_recipe_that_cannot_run_is_refused_by_name_before_anything_runs(
@@ -62,12 +71,15 @@ def test_a_file_that_is_not_a_recipe_is_refused(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_path) -> None:
-    """test that a recipe writes its tours, trains its stages into weights that load, records
-    itself (name, sha256, content) in train_log.json, resumes without redoing anything, and
-    refuses to continue a folder that another recipe made."""
+    """test that a recipe of the 30 categories writes its tours, trains its stages into
+    31-class weights that load knowing every category, records itself (name, sha256, content)
+    in train_log.json, resumes without redoing anything, and refuses to continue a folder that
+    another recipe made."""
     from models.pipeline import Pipeline
+    from storage.conventions import CATEGORIES
 
-    recipe = load_recipe(_write(tmp_path, _tiny()))
+    every = {**_tiny(), "world": {**_TINY_WORLD, "categories": "all"}}
+    recipe = load_recipe(_write(tmp_path, every))
     out, work = tmp_path / "weights", tmp_path / "work"
     said: list[str] = []
     record = run_recipe(recipe, out, work, said.append)
@@ -76,15 +88,15 @@ def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_p
     assert {"encoder", "memory", "qa"} <= set(record)
     log = json.loads((out / "train_log.json").read_text())
     assert log["recipe"]["name"] == "tiny" and log["recipe"]["sha256"] == recipe.sha256
-    assert log["recipe"]["recipe"] == _tiny()
-    Pipeline.from_dir(out)  # the weights load as the service loads them
+    assert log["recipe"]["recipe"] == every
+    assert Pipeline.from_dir(out).categories == CATEGORIES  # loaded as the service loads them
 
     said.clear()
     run_recipe(recipe, out, work, said.append)
     assert not any(m.startswith("data:") for m in said)
     assert sum("already trained" in m for m in said) == 3
 
-    other = load_recipe(_write(tmp_path, {**_tiny(), "name": "other"}))
+    other = load_recipe(_write(tmp_path, {**every, "name": "other"}))
     with pytest.raises(RecipeError, match="made by another recipe"):
         run_recipe(other, out, work, said.append)
 
@@ -105,5 +117,8 @@ def test_the_recipes_in_the_repo_load_and_merge_their_worlds() -> None:
         for spec in recipe.data:
             cfg = world_config(spec.world)
             assert cfg.sensor == world_config(recipe.data[-1].world).sensor
-    robot = world_config(load_recipe(paths[0]).data[1].world)
+    emqa30 = load_recipe(Path(lab.__file__).parent / "recipes" / "emqa30.json")
+    robot = world_config(emqa30.data[1].world)
     assert robot.tour.camera.height_m == (0.3, 1.0) and robot.sensor.depth_noise
+    assert emqa30.num_classes == 31  # its models learn all 30 categories
+    assert load_recipe(_write_tiny(paths[0].parent.parent.parent)).num_classes == 13
