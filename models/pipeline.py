@@ -203,18 +203,23 @@ class PipelineConfig:
     # probabilities renormalised to sum to 1: a re-weighting of the classes' priors that trades
     # the classes' cells against each other (a weight under 1 for void makes the map claim more
     # cells for objects). Empty: none. Fitted by `emqa calibrate`
-    # (`models.evaluate.fit_class_weights`)
+    # (`lab.calibrate`)
     class_weights: tuple[float, ...] = ()
     # the decoder prior's weight on spatial questions, as a multiple of its weight on first /
     # last ones (`Pipeline.answer_priors`): a spatial question's answer is every cell of its
     # category, which the decoded map says, while a first / last one is one instance of them,
     # which the head and the timing choose. Fitted by `emqa calibrate --spatial-prior`
-    # (`models.evaluate.fit_spatial_prior`); not shipped (1): the multiple that val chose
-    # lowered held-out IoU (docs/models.md, "Session 26")
+    # (`lab.calibrate`); not shipped (1): the multiple that val chose lowered held-out IoU
+    # (docs/models.md)
     spatial_prior: float = 1.0
     # frames wider than this many pixels are read at this width, the height in proportion
     # (`Pipeline.prepare_frames`; module docstring); None: at the sensor's resolution
     working_width: int | None = 320
+    # an encoder with the height input reads each pixel's height as if its camera rode this
+    # high above the floor (the world's z = 0): the pixel's world z less this, where it was
+    # trained on z less its camera's, always 1.5 m up. None: above the frame's own camera
+    # (a camera held higher or lower then shifts every height the encoder sees)
+    encoder_camera_height_m: float | None = None
 
     @property
     def egocentric_answer_threshold(self) -> float:
@@ -549,6 +554,8 @@ class Pipeline:
             if intr is None or c2w is None:
                 raise ValueError("this encoder reads each pixel's height: pass intr and c2w")
             depth_m = self.encoder.depth_input(depth_m, intr, c2w)
+            if self.cfg.encoder_camera_height_m is not None:
+                depth_m = self._virtual_camera_height(depth_m, c2w)
         n = rgb.shape[0]
         if self.cfg.encoder_flip:  # the mirrored frames in the same batch (height included)
             rgb, depth_m = torch.cat([rgb, rgb.flip(-1)]), torch.cat([depth_m, depth_m.flip(-1)])
@@ -566,6 +573,15 @@ class Pipeline:
             logits = (logits[:n] + logits[n:].flip(-1)) / 2
             feats = (feats[:n] + feats[n:].flip(-1)) / 2
         return logits.contiguous(), feats
+
+    def _virtual_camera_height(self, depth_m: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
+        """depth_m (B, 2, H, W): depth and height above the camera -> depth and height above
+        a camera ``encoder_camera_height_m`` above the floor (0 where the depth is invalid)."""
+        cam_z = torch.as_tensor(c2w, device=depth_m.device)[:, 2, 3].to(depth_m.dtype)  # (B,)
+        shift = (cam_z - self.cfg.encoder_camera_height_m)[:, None, None]  # (B, 1, 1)
+        valid = depth_m[:, 0] > 0
+        height = torch.where(valid, depth_m[:, 1] + shift, 0.0)  # (B, H, W)
+        return torch.stack([depth_m[:, 0], height], 1)
 
     def grow_and_project(
         self, state: SceneMemory, feats: torch.Tensor, frames: Frames
