@@ -15,10 +15,6 @@ def _write(tmp_path, recipe: dict):
     return path
 
 
-def _write_tiny(tmp_path):
-    return _write(tmp_path, _tiny())
-
-
 def _tiny() -> dict:
     return {
         "name": "tiny",
@@ -101,7 +97,7 @@ def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_p
         run_recipe(other, out, work, said.append)
 
 
-def test_the_recipes_in_the_repo_load_and_merge_their_worlds() -> None:
+def test_the_recipes_in_the_repo_load_and_merge_their_worlds(tmp_path) -> None:
     """test that every recipe under lab/recipes/ passes the checks, and that a data block's
     world is merged into the shared one key by key (the shared sensor kept beside a block's
     camera)."""
@@ -121,4 +117,4 @@ def test_the_recipes_in_the_repo_load_and_merge_their_worlds() -> None:
     robot = world_config(emqa30.data[1].world)
     assert robot.tour.camera.height_m == (0.3, 1.0) and robot.sensor.depth_noise
     assert emqa30.num_classes == 31  # its models learn all 30 categories
-    assert load_recipe(_write_tiny(paths[0].parent.parent.parent)).num_classes == 13
+    assert load_recipe(_write(tmp_path, _tiny())).num_classes == 13
