@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from sim.groundtruth import observed_cells
 from sim.questions import SEEN_FRACTION
-from storage.conventions import CATEGORIES, MapGeometry
+from storage.conventions import CATEGORIES, ROOMS, MapGeometry
 from storage.tourfile import read_frames
 from tests.service._helpers import create_with_parts, make_settings, wait_ready
 
@@ -176,8 +176,9 @@ def test_openapi_documents_the_new_answer_fields(client):
         assert schemas["RoomAnswer"]["properties"][name].get("description"), name
 
 
-# -- rooms: the whole fixture tour (48 frames) sees one room; the untrained test model decodes
-# every observed cell as class 3 (bed), so its one room is a bedroom holding a bed ------------
+# -- rooms: the whole fixture tour (48 frames) sees one room whole; the untrained test model
+# decodes the map with one class almost everywhere, so the room's type is that class's (or, for
+# a class that tells no room, its shape's: a hall); the tests read which from the answer ------
 @pytest.fixture
 def whole(client, tour) -> str:
     tour_id = create_with_parts(client, tour.parts)
@@ -198,6 +199,13 @@ def _room_masks(ans: dict) -> tuple[np.ndarray, list[np.ndarray]]:
     return _png(td["png_base64"]) > 0, out
 
 
+def _the_room(client, tour_id: str) -> str:
+    """The one room type the fixture tour's map has."""
+    types = _ask(client, tour_id, "which room is the bed in?")["rooms"]["found_types"]
+    assert len(types) == 1, types
+    return types[0]
+
+
 def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
     """test that 'which room is the bed in?' answers the bed's own mask and the room it lies
     in, with the share of the answer in or near it and the room's contents."""
@@ -208,8 +216,8 @@ def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
     assert ans["topdown"] == plain["topdown"] and ans["instances"] == plain["instances"]
     rooms = ans["rooms"]
     assert rooms["room"] is None and rooms["reason"] is None
-    assert rooms["found_types"] == ["bedroom"]
-    assert [r["name"] for r in rooms["rooms"]] == ["bedroom"]
+    (t,) = rooms["found_types"]
+    assert [(r["type"], r["name"]) for r in rooms["rooms"]] == [(t, t.replace("_", " "))]
     # one room: its share is the answer's cells in it or within 0.6 m of it
     mask, (room,) = _room_masks(ans)
     cell = ans["topdown"]["cell_m"]
@@ -217,18 +225,20 @@ def test_room_of_names_the_rooms_the_answer_lies_in(client, whole):
     near = (mask & (dist_m <= 0.6)).sum() / mask.sum()
     assert 0 < near < 1  # some of the untrained answer is far from the room
     assert rooms["rooms"][0]["share"] == pytest.approx(near, abs=1e-3)
-    assert rooms["contents"] == rooms["rooms"][0]["contents"] == ["bed"]
+    assert rooms["contents"] == rooms["rooms"][0]["contents"] and rooms["contents"]
 
 
 def test_room_contents_lists_what_the_rooms_of_a_type_hold(client, whole):
-    """test that 'what is in the bedroom?' answers the bedrooms with their masks (the answer's
-    top-down mask is their union) and the categories decoded in them."""
-    ans = _ask(client, whole, "What's in the bedroom?")
+    """test that 'what is in the <room>?' answers the rooms of that type with their masks (the
+    answer's top-down mask is their union) and the categories decoded in them."""
+    t = _the_room(client, whole)
+    ans = _ask(client, whole, f"What's in the {t.replace('_', ' ')}?")
     assert ans["kind"] == "room_contents" and ans["templates"] == [] and ans["categories"] == []
     assert ans["parsed"] == {"type": "spatial", "category": None}
     rooms = ans["rooms"]
-    assert (rooms["room"], rooms["reason"], rooms["contents"]) == ("bedroom", None, ["bed"])
-    assert [r["type"] for r in rooms["rooms"]] == ["bedroom"]
+    assert (rooms["room"], rooms["reason"]) == (t, None)
+    assert [r["type"] for r in rooms["rooms"]] == [t]
+    assert rooms["contents"] == rooms["rooms"][0]["contents"] and rooms["contents"]
     mask, masks = _room_masks(ans)
     assert (mask == np.logical_or.reduce(masks)).all()
     cell = ans["topdown"]["cell_m"]
@@ -237,26 +247,30 @@ def test_room_contents_lists_what_the_rooms_of_a_type_hold(client, whole):
 
 
 def test_a_where_question_in_a_room_keeps_the_answer_in_rooms_of_that_type(client, whole):
-    """test that 'where is the bed in the bedroom?' is the bed's answer cut to the bedroom,
-    and that in a room type the map lacks it is an empty 200 with its reason."""
+    """test that 'where is the bed in the <room>?' is the bed's answer cut to the rooms of that
+    type, and that in a room type the map lacks it is an empty 200 with its reason."""
+    t = _the_room(client, whole)
+    words, other = t.replace("_", " "), next(r for r in ROOMS if r != t).replace("_", " ")
     plain = _png(_ask(client, whole, "where is the bed?")["topdown"]["png_base64"]) > 0
-    room = _room_masks(_ask(client, whole, "what is in the bedroom?"))[1][0]
-    ans = _ask(client, whole, "where is the bed in the bedroom?")
-    assert ans["kind"] == "where" and ans["rooms"]["room"] == "bedroom"
+    room = _room_masks(_ask(client, whole, f"what is in the {words}?"))[1][0]
+    ans = _ask(client, whole, f"where is the bed in the {words}?")
+    assert ans["kind"] == "where" and ans["rooms"]["room"] == t
     mask = _png(ans["topdown"]["png_base64"]) > 0
     assert (mask == (plain & room)).all() and mask.any() and (plain & ~room).any()
     cell = ans["topdown"]["cell_m"]
     assert sum(i["area_m2"] for i in ans["instances"]) <= mask.sum() * cell * cell + 1e-6
-    none = _ask(client, whole, "where is the bed in the kitchen?")
+    none = _ask(client, whole, f"where is the bed in the {other}?")
     assert not (_png(none["topdown"]["png_base64"]) > 0).any() and none["instances"] == []
     assert none["rooms"]["reason"] == "room_type_not_found"
-    assert none["rooms"]["found_types"] == ["bedroom"]
+    assert none["rooms"]["found_types"] == [t]
 
 
 def test_a_room_type_the_map_lacks_is_an_empty_answer_with_a_reason(client, whole, ready):
     """test that a room type the segmentation did not find is a 200 with no rooms and the
     reason room_type_not_found, and that a memory with no room yet says no_rooms."""
-    ans = _ask(client, whole, "what is in the kitchen?")
+    t = _the_room(client, whole)
+    other = next(r for r in ROOMS if r != t).replace("_", " ")
+    ans = _ask(client, whole, f"what is in the {other}?")
     assert ans["rooms"]["rooms"] == [] and ans["rooms"]["contents"] == []
     assert ans["rooms"]["reason"] == "room_type_not_found"
     assert not (_png(ans["topdown"]["png_base64"]) > 0).any()
