@@ -239,15 +239,20 @@ def test_pose_noise_changes_the_memory_not_the_truth(tiny_tour, tiny_result) -> 
     """test that --pose-noise builds the memory from noisy poses (other answers, same
     questions and ground truth) and is recorded in the result."""
     from lab.ingest import EvalConfig
+    from service.settings import DEFAULT_WEIGHTS_DIR
 
     noisy = evaluate([tiny_tour], random_init=True, sizes=TINY_SIZES,
                      methods=["Ours+temporal", "SMNetDecoder"],
                      config=EvalConfig(pose_noise="independent:1"))  # fmt: skip
     assert noisy["pose_noise"] == "independent:1" and tiny_result["pose_noise"] == "none"
     assert noisy["questions"] == tiny_result["questions"]
-    a = noisy["methods"]["SMNetDecoder"]["topdown"]
-    b = tiny_result["methods"]["SMNetDecoder"]["topdown"]
-    assert a != b  # the noisy memory answers differently
+    # trained weights find the questions' objects, so a noisier memory shows in the scores
+    # (untrained tiny ones may find none either way)
+    exact, moved = (evaluate([tiny_tour], DEFAULT_WEIGHTS_DIR, methods=["SMNetDecoder"],
+                             config=EvalConfig(pose_noise=n))["methods"]["SMNetDecoder"]
+                    for n in ("none", "independent:5"))  # fmt: skip
+    assert exact["topdown"]["iou"] > 0
+    assert moved["topdown"] != exact["topdown"]  # the noisy memory answers differently
 
 
 @pytest.mark.slow
