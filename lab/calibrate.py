@@ -449,3 +449,13 @@ def write_thresholds(
         if egocentric and "Ours+temporal" in egocentric:
             cfg["egocentric_threshold"] = egocentric["Ours+temporal"]
         (d / PIPELINE_FILE).write_text(json.dumps(cfg, indent=1))
+
+
+def write_calibration(weights: str | Path, result: dict[str, Any]) -> None:
+    """Store everything `calibrate` fitted (``result``) with the weights: the thresholds, the
+    decoder-prior, timing and class weights and the spatial prior."""
+    write_thresholds(weights, result["best"], result.get("best_egocentric"))
+    write_prior_weights(weights, result.get("best_blend", {}))
+    write_timing_weight(weights, result.get("best_timing", {}))
+    write_class_weights(weights, result.get("class_weights"))
+    write_spatial_prior(weights, result.get("spatial_prior"))

@@ -315,24 +315,13 @@ def run_recipe(
 
 
 def _calibrate(spec: CalibrateSpec, out: Path, work: Path, say: Callable[[str], None]) -> dict:
-    from lab.calibrate import (
-        calibrate,
-        write_class_weights,
-        write_prior_weights,
-        write_spatial_prior,
-        write_thresholds,
-        write_timing_weight,
-    )
+    from lab.calibrate import calibrate, write_calibration
     from lab.evaluate import tour_files
 
     say(f"calibrate: {spec.houses} {spec.split} houses from seed {spec.seed_base}")
     tours = tour_files(spec.split, spec.houses, spec.seed_base, work / "calibrate",
                        spec.max_frames, world=world_config(spec.world))  # fmt: skip
     result = calibrate(tours, out)
-    write_thresholds(out, result["best"], result.get("best_egocentric"))
-    write_prior_weights(out, result.get("best_blend", {}))
-    write_timing_weight(out, result.get("best_timing", {}))
-    write_class_weights(out, result.get("class_weights"))
-    write_spatial_prior(out, result.get("spatial_prior"))
+    write_calibration(out, result)
     return {"split": spec.split, "houses": spec.houses, "seed_base": spec.seed_base,
             "max_frames": spec.max_frames, "best": result["best"]}  # fmt: skip

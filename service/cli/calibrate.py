@@ -45,14 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import tempfile
 
-    from lab.calibrate import (
-        calibrate,
-        write_class_weights,
-        write_prior_weights,
-        write_spatial_prior,
-        write_thresholds,
-        write_timing_weight,
-    )
+    from lab.calibrate import calibrate, write_calibration
     from lab.evaluate import tour_files
 
     weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS_DIR
@@ -66,11 +59,7 @@ def run(args: argparse.Namespace) -> int:
                            spatial_prior=args.spatial_prior)  # fmt: skip
     print(json.dumps(result, indent=1))
     if args.write:
-        write_thresholds(weights, result["best"], result.get("best_egocentric"))
-        write_prior_weights(weights, result.get("best_blend", {}))
-        write_timing_weight(weights, result.get("best_timing", {}))
-        write_class_weights(weights, result.get("class_weights"))
-        write_spatial_prior(weights, result.get("spatial_prior"))
+        write_calibration(weights, result)
         sys.stderr.write(f"wrote the thresholds (decoder-prior, timing and class weights, "
                          f"spatial prior) to {weights}\n")  # fmt: skip
     return 0

@@ -81,7 +81,7 @@ def trained(tmp_path_factory) -> Settings:
 def test_the_real_cabinet_is_imported_asked_and_answered(imported, trained) -> None:
     """test that fr3_cabinet imported with up=auto (its floor within 5° of the motion capture's
     +z) ingests over HTTP with every frame in memory, keeps its up under up=auto again, and
-    answers "where did you see the cabinet?" with a mask of the map's shape."""
+    answers "where did you see the drawers?" with a mask of the map's shape."""
     path, summary = imported
     assert summary["kept"] == 58
     up = np.asarray(summary["up_axis"])
@@ -96,7 +96,7 @@ def test_the_real_cabinet_is_imported_asked_and_answered(imported, trained) -> N
         rot = np.asarray(body["source"]["up_rotation"]).reshape(3, 3)
         assert rot[2, 2] > math.cos(math.radians(2.0))  # already z-up: found again, unturned
         r = client.post(
-            f"/tours/{tour_id}/ask", json={"question": "where did you see the cabinet?"}
+            f"/tours/{tour_id}/ask", json={"question": "where did you see the drawers?"}
         )
         assert r.status_code == 200, r.text
         answer = r.json()
