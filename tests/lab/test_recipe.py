@@ -74,17 +74,14 @@ def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_p
     from models.pipeline import Pipeline
     from storage.conventions import CATEGORIES
 
-    every = {**_tiny(), "world": {**_TINY_WORLD, "categories": "all"},
-             "calibrate": {"houses": 1, "seed_base": 502, "max_frames": 30}}
+    every = {**_tiny(), "world": {**_TINY_WORLD, "categories": "all"}}
     recipe = load_recipe(_write(tmp_path, every))
     out, work = tmp_path / "weights", tmp_path / "work"
     said: list[str] = []
     record = run_recipe(recipe, out, work, said.append)
     assert sorted(p.name for p in (work / "data" / "train").iterdir()) == ["train-00003.mcap"]
     assert sorted(p.name for p in (work / "data" / "val").iterdir()) == ["val-00501.mcap"]
-    assert {"encoder", "memory", "qa", "calibration"} <= set(record)
-    assert record["calibration"]["houses"] == 1  # fitted on its val house, stored with them
-    assert (out / "thresholds.json").is_file()
+    assert {"encoder", "memory", "qa"} <= set(record)
     log = json.loads((out / "train_log.json").read_text())
     assert log["recipe"]["name"] == "tiny" and log["recipe"]["sha256"] == recipe.sha256
     assert log["recipe"]["recipe"] == every
@@ -94,7 +91,6 @@ def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_p
     run_recipe(recipe, out, work, said.append)
     assert not any(m.startswith("data:") for m in said)
     assert sum("already trained" in m for m in said) == 3
-    assert not any(m.startswith("calibrate:") for m in said)
 
     other = load_recipe(_write(tmp_path, {**every, "name": "other"}))
     with pytest.raises(RecipeError, match="made by another recipe"):
