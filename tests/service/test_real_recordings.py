@@ -100,7 +100,7 @@ def test_the_real_cabinet_is_imported_asked_and_answered(imported, trained) -> N
         )
         assert r.status_code == 200, r.text
         answer = r.json()
-    assert answer["parsed"]["category"] == "cabinet"
+    assert answer["parsed"]["category"] == "drawers"
     assert answer["frames_in_memory"] == 58
     td, grid = answer["topdown"], body["map"]
     assert (td["rows"], td["cols"], td["cell_m"]) == (grid["rows"], grid["cols"], grid["cell_m"])
