@@ -245,7 +245,7 @@ def set_class_weights(pipe: Pipeline, weights: Sequence[float]) -> None:
 def calibrate(
     tours: Sequence[str | Path],
     weights: str | Path,
-    thresholds: Sequence[float] = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
+    thresholds: Sequence[float] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
     methods: Sequence[str] = (
         "Ours+temporal",
         "Ours",

@@ -238,11 +238,13 @@ def tour_files(
     max_frames: int | None = None,
     world: Any = None,
     progress: Progress | None = None,
+    workers: int | None = None,
 ) -> list[Path]:
     """Tours of ``houses`` generated houses (seeds ``seed_base``, +1, ...) from ``split``'s
     furniture pool, written by `sim.world.write_tour` as ``cache_dir/SPLIT-SEED-FRAMES.mcap``
     (``-WORLD.mcap``, a hash of ``world``, when it is not the default); files already there are
-    reused. ``world``: a `sim.world.WorldConfig` (default one)."""
+    reused. ``world``: a `sim.world.WorldConfig` (default one). ``workers`` > 1 writes that many
+    tours at once (`lab._tours`), without ``progress``."""
     import hashlib
 
     from sim.world import WorldConfig, write_tour  # the renderer only when tours are written
@@ -253,10 +255,16 @@ def tour_files(
         tag = "-" + hashlib.blake2b(repr(world).encode(), digest_size=4).hexdigest()
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for k in range(houses):
+    paths = [cache / f"{split}-{seed_base + k:05d}-{max_frames if max_frames else 'all'}{tag}.mcap"
+             for k in range(houses)]  # fmt: skip
+    if workers is not None and workers > 1:
+        from lab._tours import TourJob, write_tours
+
+        write_tours([TourJob(seed_base + k, p, split, world, max_frames)
+                     for k, p in enumerate(paths)], workers, log.info)  # fmt: skip
+        return paths
+    for k, path in enumerate(paths):
         seed = seed_base + k
-        path = cache / f"{split}-{seed:05d}-{max_frames if max_frames else 'all'}{tag}.mcap"
         if not path.is_file():
             log.info("writing %s", path)
             tmp = path.with_suffix(".mcap.tmp")
@@ -267,7 +275,6 @@ def tour_files(
                 tmp.unlink(missing_ok=True)
                 raise
             tmp.rename(path)
-        paths.append(path)
     return paths
 
 

@@ -39,6 +39,7 @@ import enum
 import hashlib
 import json
 import logging
+import os
 import typing
 from collections.abc import Callable
 from pathlib import Path
@@ -251,23 +252,21 @@ def world_config(world: dict[str, Any], where: str = "recipe") -> Any:
     return _build(WorldConfig, world, f"{where}.world")
 
 
-def _write_data(recipe: Recipe, work: Path, say: Callable[[str], None]) -> Path:
-    from sim.world import write_tour
+def _write_data(
+    recipe: Recipe, work: Path, say: Callable[[str], None], workers: int | None = None
+) -> Path:
+    from lab._tours import TourJob, write_tours
 
     root = work / "data"
+    jobs = []
     for spec in recipe.data:
         out = root / spec.split
         out.mkdir(parents=True, exist_ok=True)
         cfg = world_config(spec.world)
-        for k in range(spec.houses):
-            seed = spec.seed_base + k
-            path = out / f"{spec.split}-{seed:05d}.mcap"
-            if path.exists():
-                continue
-            say(f"data: {spec.split} house {seed} ({k + 1}/{spec.houses})")
-            tmp = path.with_suffix(".mcap.tmp")
-            write_tour(seed, tmp, spec.split, cfg, spec.max_frames)
-            tmp.rename(path)  # a tour is there whole or not at all
+        jobs += [TourJob(seed, out / f"{spec.split}-{seed:05d}.mcap", spec.split, cfg,
+                         spec.max_frames)
+                 for seed in range(spec.seed_base, spec.seed_base + spec.houses)]  # fmt: skip
+    write_tours(jobs, workers, lambda m: say(f"data: {m}"))
     return root
 
 
@@ -278,9 +277,11 @@ def run_recipe(
     say: Callable[[str], None] = log.info,
     restart: bool = False,
     device: str = "cpu",
+    workers: int | None = None,
 ) -> dict:
     """Run ``recipe`` into the weights folder ``out`` with its tours under ``work``; resumable.
-    Returns the training log (``out/train_log.json``) with the recipe in it."""
+    Returns the training log (``out/train_log.json``) with the recipe in it. ``workers``: tours
+    written at once (default: one a core)."""
     from lab.train import train
 
     out, work = Path(out), Path(work)
@@ -291,7 +292,7 @@ def run_recipe(
         if previous is not None and previous != recipe.sha256 and not restart:
             raise RecipeError(f"{out} was made by another recipe (sha256 {previous[:12]}); "
                               f"choose another --out or pass --restart")  # fmt: skip
-    data = _write_data(recipe, work, say)
+    data = _write_data(recipe, work, say, workers)
     stage_names = [s.stage for s in recipe.stages]
     if len(set(stage_names)) != len(stage_names):
         raise RecipeError(f"recipe.stages names a stage twice: {stage_names}")
@@ -309,18 +310,25 @@ def run_recipe(
                         "recipe": json.loads(recipe.text)}  # fmt: skip
     log_path.write_text(json.dumps(record, indent=1) + "\n")
     if recipe.calibrate is not None and ("calibration" not in record or restart):
-        record["calibration"] = _calibrate(recipe.calibrate, out, work, say)
+        record["calibration"] = _calibrate(recipe.calibrate, out, work, say, workers)
         log_path.write_text(json.dumps(record, indent=1) + "\n")
     return record
 
 
-def _calibrate(spec: CalibrateSpec, out: Path, work: Path, say: Callable[[str], None]) -> dict:
+def _calibrate(
+    spec: CalibrateSpec,
+    out: Path,
+    work: Path,
+    say: Callable[[str], None],
+    workers: int | None = None,
+) -> dict:
     from lab.calibrate import calibrate, write_calibration
     from lab.evaluate import tour_files
 
     say(f"calibrate: {spec.houses} {spec.split} houses from seed {spec.seed_base}")
     tours = tour_files(spec.split, spec.houses, spec.seed_base, work / "calibrate",
-                       spec.max_frames, world=world_config(spec.world))  # fmt: skip
+                       spec.max_frames, world=world_config(spec.world),
+                       workers=workers or os.cpu_count())  # fmt: skip
     result = calibrate(tours, out)
     write_calibration(out, result)
     return {"split": spec.split, "houses": spec.houses, "seed_base": spec.seed_base,

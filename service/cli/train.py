@@ -23,6 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "resumable; the other training options then come from the recipe",
     )
     tr.add_argument("--work", default="data", help="with --recipe: where its tours go")
+    tr.add_argument("--workers", type=int, default=None,
+                    help="with --recipe: tours rendered at once (default: one a core)")  # fmt: skip
     tr.add_argument("--data", default=None, help="folder with train/ and val/ tours (.mcap)")
     tr.add_argument("--out", default="weights", help="weights folder (default: weights)")
     tr.add_argument(
@@ -137,11 +139,14 @@ def _run_recipe(args: argparse.Namespace) -> int:
         sys.stderr.write(msg + "\n")
         sys.stderr.flush()
 
+    if args.workers is not None and args.workers < 1:
+        sys.stderr.write(f"emqa: error: --workers must be at least 1, not {args.workers}\n")
+        return 2
     try:
         recipe = load_recipe(args.recipe)
         device = getattr(args, "device", "cpu")
         record = run_recipe(recipe, args.out, args.work, say, restart=args.restart,
-                            device=device)  # fmt: skip
+                            device=device, workers=args.workers)  # fmt: skip
     except RecipeError as e:
         sys.stderr.write(f"emqa: error: {e}\n")
         return 2

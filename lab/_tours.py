@@ -1,0 +1,65 @@
+"""Tours written side by side: one process a tour, each written whole or not at all.
+
+Rendering a tour is one core's work (about 9 frames/s for a 640x480 Kinect-modelled tour on a
+2-core AVX2 CPU), so a recipe's or an evaluation's tours go in parallel, ``workers`` at a time
+(default: every core)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["TourJob", "write_tours"]
+
+
+@dataclass(frozen=True)
+class TourJob:
+    """One tour to write: house ``seed`` of ``split``'s pool, rendered with ``world``."""
+
+    seed: int
+    path: Path
+    split: str
+    world: Any
+    max_frames: int | None
+
+
+def _write(job: TourJob) -> Path:
+    from sim.world import write_tour
+
+    tmp = job.path.with_suffix(".mcap.tmp")
+    try:
+        write_tour(job.seed, tmp, job.split, job.world, job.max_frames)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.rename(job.path)  # a tour is there whole or not at all
+    return job.path
+
+
+def write_tours(
+    jobs: Sequence[TourJob],
+    workers: int | None = None,
+    say: Callable[[str], None] | None = None,
+) -> None:
+    """Write every job's tour whose file is missing, ``workers`` processes at a time."""
+    todo = [j for j in jobs if not j.path.is_file()]
+    if not todo:
+        return
+    n = max(1, min(workers or os.cpu_count() or 1, len(todo)))
+    if n == 1:
+        for k, job in enumerate(todo):
+            if say:
+                say(f"tour {job.split} {job.seed} ({k + 1}/{len(todo)})")
+            _write(job)
+        return
+    with ProcessPoolExecutor(n) as pool:
+        futures = {pool.submit(_write, job): job for job in todo}
+        for k, done in enumerate(as_completed(futures)):
+            job = futures[done]
+            done.result()  # a failed tour stops the whole: its error, not a missing file later
+            if say:
+                say(f"tour {job.split} {job.seed} written ({k + 1}/{len(todo)})")
