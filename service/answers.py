@@ -41,8 +41,7 @@ from service.schemas import (
     TopdownMask,
     WhenAnswer,
 )
-from sim.questions import SEEN_FRACTION, intervals
-from storage.conventions import CATEGORIES, MapGeometry
+from storage.conventions import CATEGORIES, SEEN_FRACTION, MapGeometry, intervals
 
 if TYPE_CHECKING:
     from service.context import ServiceContext

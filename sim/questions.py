@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from storage.conventions import CATEGORIES, SEEN_FRACTION
+from storage.conventions import CATEGORIES, SEEN_FRACTION, intervals
 
 __all__ = [
     "SEEN_FRACTION",
@@ -52,16 +52,6 @@ def seen_steps(
             if iid != 0:
                 hits.setdefault(int(iid), []).append(step)
     return {k: np.asarray(v, np.int64) for k, v in sorted(hits.items())}
-
-
-def intervals(steps: np.ndarray) -> list[list[int]]:
-    """Sorted steps as inclusive runs [[start, end], ...]."""
-    if len(steps) == 0:
-        return []
-    breaks = np.nonzero(np.diff(steps) != 1)[0]
-    starts = np.concatenate([[steps[0]], steps[breaks + 1]])
-    ends = np.concatenate([steps[breaks], [steps[-1]]])
-    return [[int(a), int(b)] for a, b in zip(starts, ends, strict=True)]
 
 
 def _question(

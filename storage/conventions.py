@@ -50,6 +50,7 @@ __all__ = [
     "backproject",
     "categories_for",
     "category_id",
+    "intervals",
     "map_to_image",
 ]
 
@@ -278,3 +279,14 @@ def map_to_image(grid: np.ndarray) -> np.ndarray:
 # cells is observed there: the questions' ground truth (`sim.questions`) and the answers'
 # sightings (`models.instances`) count alike
 SEEN_FRACTION = 0.10
+
+
+def intervals(steps: np.ndarray) -> list[list[int]]:
+    """Sorted steps as inclusive runs [[start, end], ...]: how sightings are written, in the
+    questions' ground truth and in the answers alike."""
+    if len(steps) == 0:
+        return []
+    breaks = np.nonzero(np.diff(steps) != 1)[0]
+    starts = np.concatenate([[steps[0]], steps[breaks + 1]])
+    ends = np.concatenate([steps[breaks], [steps[-1]]])
+    return [[int(a), int(b)] for a, b in zip(starts, ends, strict=True)]
