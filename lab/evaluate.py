@@ -292,6 +292,7 @@ def evaluate(
 
     Returns ``{"houses", "questions", "weights", "random_init", "shared_s", "wall_s",
     "cpu_s", "methods": {name: {"topdown", "egocentric", "by_type": {type: top-down metrics},
+    "by_category": {category: top-down metrics},
     "wall_s"} or {"skipped": reason}}}``, metrics as `lab.metrics.summarise` gives them
     (fractions; egocentric over the questions that have egocentric frames). A method's
     ``wall_s`` is the time in its own parts; the shared encoder + memory ingestion is
@@ -326,6 +327,10 @@ def evaluate(
             "egocentric": summarise([s.egocentric for s in scores if s.egocentric is not None]),
             "by_type": {
                 t: summarise([s.topdown for s in scores if s.type == t]) for t in QUESTION_TYPES
+            },
+            "by_category": {
+                c: summarise([s.topdown for s in scores if s.category == c])
+                for c in sorted({s.category for s in scores})
             },
             "wall_s": round(timer.seconds.get(m, 0.0), 2),
         }
@@ -401,6 +406,17 @@ def format_table(result: dict[str, Any]) -> str:
         if "skipped" not in r:
             cells = [_cell(r["by_type"][t], k) for t in QUESTION_TYPES for k in keys]
             lines.append(f"{name:{w}}" + "".join(f"{c:>14}" for c in cells))
+    scored = {n: r for n, r in result["methods"].items() if "by_category" in r}
+    cats = sorted({c for r in scored.values() for c in r["by_category"]})
+    if scored and cats:
+        w3 = max(len(c) for c in cats) + 8
+        lines += ["", "top-down IoU by category (questions)",
+                  f"{'category':{w3}}" + "".join(f"{n:>16}" for n in scored)]  # fmt: skip
+        for c in cats:
+            n = next(r["by_category"][c]["n"] for r in scored.values() if c in r["by_category"])
+            cells = [_cell(r["by_category"][c], "iou") if c in r["by_category"] else "-"
+                     for r in scored.values()]  # fmt: skip
+            lines.append(f"{f'{c} ({n})':{w3}}" + "".join(f"{x:>16}" for x in cells))
     pairs = result.get("paired") or {}
     if pairs:
         w2 = max(len(p) for p in pairs) + 2

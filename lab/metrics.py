@@ -123,12 +123,13 @@ def to_grid(values: np.ndarray, src: MapGeometry, dst: MapGeometry) -> np.ndarra
 
 @dataclass(frozen=True)
 class QuestionScores:
-    """One method on one question: its type, the top-down scores and, when the question has
-    egocentric frames, the mean scores over them."""
+    """One method on one question: its type, the top-down scores, when the question has
+    egocentric frames the mean scores over them, and the category asked about."""
 
     type: str
     topdown: MaskScores
     egocentric: MaskScores | None
+    category: str = ""
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,7 @@ def score_tour(
             break
     return {
         name: [
-            QuestionScores(q["type"], topdown[name][i], _mean(ego[name][i]))
+            QuestionScores(q["type"], topdown[name][i], _mean(ego[name][i]), q.get("category", ""))
             for i, q in enumerate(gt.questions)
         ]
         for name in preds

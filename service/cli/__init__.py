@@ -55,4 +55,3 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError, FileNotFoundError) as exc:
         sys.stderr.write(f"emqa: error: {exc}\n")
         return 2
-

@@ -39,4 +39,3 @@ class Progresses:
 
     def __call__(self, label: str, done: int, total: int) -> None:
         self.bars.setdefault(label, Progress(label))(done, total)
-

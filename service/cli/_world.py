@@ -11,10 +11,34 @@ import argparse
 import dataclasses
 from typing import Any
 
-__all__ = ["MOTIONS", "SENSORS", "add_world_options", "world_config"]
+__all__ = [
+    "CATEGORY_SETS",
+    "MOTIONS",
+    "SENSORS",
+    "add_content_options",
+    "add_world_options",
+    "with_content",
+    "world_config",
+]
 
 SENSORS = ("none", "kinect")  # sim.sensor.SensorPreset
 MOTIONS = ("level", "handheld", "robot")  # sim.tour.Motion
+CATEGORY_SETS = ("paper", "all")  # storage.conventions.CategorySet
+
+
+def add_content_options(p: argparse.ArgumentParser) -> None:
+    """Add --categories and --clutter (``sim.world.WorldConfig``, placed by ``sim.extras``)."""
+    p.add_argument("--categories", choices=CATEGORY_SETS, default="paper",
+                   help="the categories the houses hold and label: the paper's 12 (default, "
+                   "the world the shipped weights know) or all 30")  # fmt: skip
+    p.add_argument("--clutter", action="store_true",
+                   help="small things on tables, desks and counters and things on walls "
+                   "(void unless of one of the world's categories)")  # fmt: skip
+
+
+def with_content(args: argparse.Namespace, cfg: Any) -> Any:
+    """``cfg`` (a `sim.world.WorldConfig`) with the categories and clutter of ``args``."""
+    return dataclasses.replace(cfg, categories=args.categories, clutter=args.clutter)
 
 
 def add_world_options(p: argparse.ArgumentParser) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from service.cli import eval_real
 from service.cli._progress import Progresses
-from service.cli._world import add_world_options, world_config
+from service.cli._world import add_content_options, add_world_options, with_content, world_config
 from service.settings import DEFAULT_WEIGHTS_DIR
 
 __all__ = ["add_parser", "run"]
@@ -54,7 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default="none",
         help="none | independent:K | drift[:K]: noisy poses build the memory",
     )
-    add_world_options(ev)  # the held-out houses' sensor and camera
+    add_content_options(ev)  # the held-out houses' categories,
+    add_world_options(ev)  # sensor and camera
     ev.set_defaults(func=run)
     # sub-commands that score other tours than generated houses (``emqa eval real``) are added to
     # these; each sets its own ``func``, and plain ``emqa eval --houses N`` runs `run`
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         if t is not None and not 0.0 < t < 1.0:
             sys.stderr.write(f"emqa: error: {flag} is a probability in (0, 1), not {t}\n")
             return 2
-    world = world_config(args)
+    world = with_content(args, world_config(args))
     weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS_DIR
     progress = Progresses()
     with tempfile.TemporaryDirectory(prefix="emqa-eval-") as tmp:

@@ -6,33 +6,11 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from service.cli._progress import Progress
-from service.cli._world import add_world_options, world_config
+from service.cli._world import add_content_options, add_world_options, with_content, world_config
 
 __all__ = ["add_parser", "run"]
-
-if TYPE_CHECKING:
-    from sim.world import WorldConfig
-
-CATEGORY_SETS = ("paper", "all")  # storage.conventions.CategorySet
-
-
-def _add_content_options(p: argparse.ArgumentParser) -> None:
-    """Add --categories and --clutter (``sim.world.WorldConfig``, placed by ``sim.extras``)."""
-    p.add_argument("--categories", choices=CATEGORY_SETS, default="paper",
-                   help="the categories the houses hold and label: the paper's 12 (default, "
-                   "the world the shipped weights know) or all 30")  # fmt: skip
-    p.add_argument("--clutter", action="store_true",
-                   help="small things on tables, desks and counters and things on walls "
-                   "(void unless of one of the world's categories)")  # fmt: skip
-
-
-def _with_content(args: argparse.Namespace, cfg: WorldConfig) -> WorldConfig:
-    import dataclasses
-
-    return dataclasses.replace(cfg, categories=args.categories, clutter=args.clutter)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -47,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     tour.add_argument("--width", type=int, default=320)
     tour.add_argument("--height", type=int, default=240)
     tour.add_argument("--max-frames", type=int, default=None)
-    _add_content_options(tour)
+    add_content_options(tour)
     add_world_options(tour)
     ds = sim.add_parser("dataset", help="write many houses' tours (seeds seed-base, +1, ...)")
     ds.add_argument("--split", choices=("train", "val", "test"), default="train")
@@ -65,13 +43,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "channel within 1 +- 2V (training data; default 0: the catalog models as they are)",
     )
     ds.add_argument("--overwrite", action="store_true")
-    _add_content_options(ds)
+    add_content_options(ds)
     add_world_options(ds)
     pics = sim.add_parser("pictures", help="frames and a ground-truth map with the tour, as PNG")
     pics.add_argument("--seed", type=int, default=1)
     pics.add_argument("--split", choices=("train", "val", "test"), default="train")
     pics.add_argument("--out-dir", default="docs/img")
-    _add_content_options(pics)
+    add_content_options(pics)
     return group
 
 
@@ -83,7 +61,7 @@ def _tour(args: argparse.Namespace) -> int:
     from sim.world import WorldConfig, write_tour
 
     cfg = world_config(args, WorldConfig(width=args.width, height=args.height))
-    cfg = _with_content(args, cfg)
+    cfg = with_content(args, cfg)
     summary = write_tour(
         args.seed, args.out, args.split, cfg, args.max_frames, Progress(f"tour {args.seed}")
     )
@@ -102,7 +80,7 @@ def _dataset(args: argparse.Namespace) -> int:
     cfg = world_config(args, cfg)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = _with_content(args, cfg)
+    cfg = with_content(args, cfg)
     for k in range(args.houses):
         seed = args.seed_base + k
         path = out / f"{args.split}-{seed:05d}.mcap"
@@ -128,7 +106,7 @@ def _pictures(args: argparse.Namespace) -> int:
     from sim.pictures import make_pictures
     from sim.world import WorldConfig
 
-    cfg = _with_content(args, WorldConfig())
+    cfg = with_content(args, WorldConfig())
     paths = make_pictures(args.seed, Path(args.out_dir), args.split, config=cfg)
     print(json.dumps({"written": [str(p) for p in paths]}))
     return 0

@@ -31,7 +31,7 @@ from models.encoder import RGBDEncoder
 from models.pipeline import Frames
 from sim.house import HouseConfig
 from sim.world import WorldConfig, write_tour
-from storage.conventions import MapGeometry
+from storage.conventions import CATEGORIES, MapGeometry
 from storage.tourfile import read_frames, read_ground_truth
 from tests.models._model_helpers import TINY_ENCODER, TINY_MEMORY, random_frames, tiny_pipeline
 
@@ -179,8 +179,9 @@ def test_a_perfect_predictor_scores_one_through_a_shifted_grid(tiny_tour) -> Non
 
 @pytest.mark.slow
 def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
-    """test that the result has every method with top-down, egocentric and per-type metrics in
-    [0, 1], standard errors, counts and timings, and serialises as strict JSON."""
+    """test that the result has every method with top-down, egocentric, per-type and
+    per-category metrics in [0, 1], standard errors, counts and timings, and serialises as
+    strict JSON."""
     r = tiny_result
     json.dumps(r, allow_nan=False)
     assert r["houses"] == 1 and r["questions"] > 0 and r["random_init"] is True
@@ -189,7 +190,10 @@ def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
         assert "skipped" not in m, name
         assert m["topdown"]["n"] == r["questions"] and m["wall_s"] >= 0
         assert sum(m["by_type"][t]["n"] for t in ("spatial", "first", "last")) == r["questions"]
-        blocks = [m["topdown"], m["egocentric"], *(b for b in m["by_type"].values() if b["n"])]
+        assert sum(b["n"] for b in m["by_category"].values()) == r["questions"]
+        assert set(m["by_category"]) <= set(CATEGORIES) and "" not in m["by_category"]
+        blocks = [m["topdown"], m["egocentric"], *(b for b in m["by_type"].values() if b["n"]),
+                  *m["by_category"].values()]  # fmt: skip
         for block in blocks:
             for key in ("iou", "iou_sem", "recall", "recall_sem", "precision", "precision_sem"):
                 assert 0.0 <= block[key] <= 1.0, (name, key, block[key])
@@ -200,7 +204,10 @@ def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
     a, b = r["methods"]["Ours+temporal"]["topdown"], r["methods"]["Ours"]["topdown"]
     assert pair["all"]["diff"] == pytest.approx(a["iou"] - b["iou"])
     assert pair["all"]["wins"] + pair["all"]["losses"] <= r["questions"]
-    assert "question by question" in format_table(r)
+    table = format_table(r)
+    assert "question by question" in table and "top-down IoU by category" in table
+    for c, b in r["methods"]["Ours+temporal"]["by_category"].items():
+        assert f"{c} ({b['n']})" in table
 
 
 def test_paired_differences_by_hand() -> None:

@@ -8,7 +8,7 @@ import pytest
 from mcap.reader import make_reader
 
 from service.cli import main
-from service.cli.sim import CATEGORY_SETS
+from service.cli._world import CATEGORY_SETS
 from storage.conventions import PAPER_CATEGORIES, CategorySet
 
 
