@@ -270,10 +270,37 @@ function answerDetail(a) {
     return `${a.parsed.type === "first" ? "first" : "last"} seen at ${seenText(w.answer)}; ` +
       `seen in ${spans}` + (w.frame_step > 1 ? ` (to ${w.frame_step} frames)` : "");
   }
+  const rooms = a.rooms ? roomDetail(a) : "";
   if (a.objects) {
-    return a.objects.map((o) => `${o.category}: ${o.instances.length} region(s)`).join("; ");
+    return a.objects.map((o) => `${o.category}: ${o.instances.length} region(s)`).join("; ") +
+      (rooms ? `; ${rooms}` : "");
   }
-  return "";
+  return rooms;
+}
+
+const ROOM_REASONS = {
+  no_rooms: () => "no room in the map yet",
+  room_type_not_found: (r) => `no ${r.room.replace("_", " ")} in the map` +
+    (r.found_types.length ? ` (it has: ${r.found_types.join(", ").replaceAll("_", " ")})` : ""),
+  object_not_found: () => "the object was not found, so it is in no room",
+  outside_rooms: () => "the answer lies in none of the map's rooms",
+};
+
+// The rooms of an answer, in words: which room an object is in, what a room holds, or the room
+// a where-question was narrowed to.
+function roomDetail(a) {
+  const r = a.rooms;
+  if (r.reason) return (ROOM_REASONS[r.reason] || (() => r.reason))(r);
+  const share = (x) => (x.share != null ? ` (${Math.round(100 * x.share)}%)` : "");
+  const names = r.rooms.map((x) => `${x.name}${share(x)}, ${x.area_m2.toFixed(1)} m²`);
+  if (a.kind === "room_of") {
+    return `in ${names.join("; ")}` +
+      (r.contents.length ? `; that room holds ${r.contents.join(", ")}` : "");
+  }
+  if (a.kind === "room_contents") {
+    return `${names.join("; ")}: ${r.contents.length ? r.contents.join(", ") : "nothing decoded"}`;
+  }
+  return `only in ${names.join("; ")}`;
 }
 
 async function ask(question) {

@@ -1,5 +1,5 @@
-"""The web page shows the answer kinds: a count, the times of a sighting, every object's mask
-(the real server in a subprocess with the tiny untrained models, a headless Chromium)."""
+"""The web page shows the answer kinds: a count, the times of a sighting, every object's mask,
+the rooms (the real server in a subprocess with the tiny untrained models, a headless Chromium)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,10 @@ from tests.service.test_e2e import serve
 from tests.service.test_web import CHROMIUM, FLAGS, _need_browser
 
 
-def test_the_page_shows_counts_times_and_several_objects(tmp_path: Path, tour) -> None:
-    """test that the page writes the count and the sightings the API gives, and paints the
-    masks of every object of a question about several."""
+def test_the_page_shows_counts_times_several_objects_and_rooms(tmp_path: Path, tour) -> None:
+    """test that the page writes the count, the sightings and the rooms the API gives (the room
+    an object is in, or why there is none), and paints the masks of every object of a
+    question about several."""
     sync_playwright = _need_browser()
     server = serve(tmp_path / "data", tmp_path / "no-weights")
     with server as api, sync_playwright() as p:
@@ -50,5 +51,13 @@ def test_the_page_shows_counts_times_and_several_objects(tmp_path: Path, tour) -
             const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
             let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] > 0; return n; }""")
         assert painted == cells > 0
+        a = ask("which room is the sofa in?", "room_of (spatial) question about the sofa:")
+        detail, r = page.inner_text("#answer-detail"), a["rooms"]
+        reasons = {"no_rooms": "no room in the map yet", "object_not_found": "not found",
+                   "outside_rooms": "in none of the map's rooms"}  # fmt: skip
+        if r["reason"] is not None:
+            assert reasons[r["reason"]] in detail, (r, detail)
+        else:
+            assert detail.startswith(f"in {r['rooms'][0]['name']}"), (r, detail)
         browser.close()
     assert not errors, errors
