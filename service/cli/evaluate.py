@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from service.cli import eval_real
+from service.cli import eval_kinds, eval_real
 from service.cli._progress import Progresses
 from service.cli._world import add_content_options, add_world_options, with_content, world_config
 from service.settings import DEFAULT_WEIGHTS_DIR
@@ -61,6 +61,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     # these; each sets its own ``func``, and plain ``emqa eval --houses N`` runs `run`
     sources = ev.add_subparsers(dest="source", required=False, metavar="SOURCE")
     eval_real.add_parser(sources)
+    eval_kinds.add_parser(sources)
     return ev
 
 
