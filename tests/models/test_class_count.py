@@ -1,5 +1,6 @@
 """Tests that the models take their class count from their configuration, not the category list:
-the shipped 13-class weights load beside the 30 categories, and a 31-class model runs."""
+the shipped weights load knowing the categories of their class count, and a 31-class model
+runs."""
 
 from __future__ import annotations
 
@@ -50,10 +51,12 @@ def test_a_31_class_pipeline_answers_about_an_added_category():
 
 
 @pytest.mark.skipif(not (WEIGHTS / "pipeline.json").exists(), reason="no shipped weights")
-def test_the_shipped_13_class_weights_load_and_know_the_papers_categories():
-    """test that the shipped weights load with 30 categories listed and say they know the
-    paper's 12 only."""
+def test_the_shipped_weights_know_the_categories_their_classes_cover():
+    """test that the shipped weights' encoder and memory agree on their class count, one of the
+    two category sets (the paper's 12, 13 classes, or all 30, 31 classes), and that the pipeline
+    lists the categories of that count."""
     pipe = Pipeline.from_dir(WEIGHTS)
-    assert pipe.memory_model.config.num_classes == PAPER_NUM_CLASSES
-    assert pipe.encoder.config.num_classes == PAPER_NUM_CLASSES
-    assert pipe.categories == PAPER_CATEGORIES
+    n = pipe.memory_model.config.num_classes
+    assert pipe.encoder.config.num_classes == n
+    assert n in (PAPER_NUM_CLASSES, NUM_CLASSES)
+    assert pipe.categories == (PAPER_CATEGORIES if n == PAPER_NUM_CLASSES else CATEGORIES)

@@ -5,21 +5,21 @@ errors (unknown object, not a question, a category the loaded model does not kno
 from __future__ import annotations
 
 import base64
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from models.encoder import EncoderConfig
+from models.memory import MemoryConfig
+from models.pipeline import Pipeline
 from service.app import create_app
 from sim.groundtruth import observed_cells
 from sim.questions import SEEN_FRACTION
-from storage.conventions import CATEGORIES, ROOMS, MapGeometry
+from storage.conventions import CATEGORIES, PAPER_NUM_CLASSES, ROOMS, MapGeometry
 from storage.tourfile import read_frames
 from tests.service._helpers import create_with_parts, make_settings, wait_ready
-
-SHIPPED_WEIGHTS = Path(__file__).parents[2] / "weights"
 
 
 def _png(b64: str) -> np.ndarray:
@@ -148,11 +148,17 @@ def test_an_unknown_object_gets_the_nearest_categories(client, ready):
 
 
 def test_a_category_the_loaded_model_does_not_know_is_refused(tmp_path):
-    """test that with the shipped weights (the paper's 12 categories) a question about an
-    added category gets a 422 naming both counts, while a known one goes on to the memory."""
+    """test that with a model of the paper's 12 categories (13 classes, saved and loaded as
+    trained weights are) a question about an added category gets a 422 naming both counts,
+    while a known one goes on to the memory."""
     if len(CATEGORIES) == 12:
         pytest.skip("the categories are the paper's 12: every model knows them all")
-    settings = make_settings(tmp_path / "data", weights_dir=SHIPPED_WEIGHTS)
+    w13 = tmp_path / "weights-13"
+    Pipeline.random_init(EncoderConfig(widths=(8, 16, 32, 64), stem_width=8, feat_dim=16,
+                                       num_classes=PAPER_NUM_CLASSES),
+                         MemoryConfig(feat_dim=16, mem_dim=16, decoder_widths=(16,),
+                                      num_classes=PAPER_NUM_CLASSES), 8).save_dir(w13)  # fmt: skip
+    settings = make_settings(tmp_path / "data", weights_dir=w13, allow_untrained=False)
     with TestClient(create_app(settings)) as c:
         tour_id = c.post("/tours", json={"name": "empty"}).json()["id"]
         body = _ask(c, tour_id, "where is the telly?", status=422)

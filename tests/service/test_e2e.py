@@ -19,13 +19,8 @@ from tests.service._helpers import MCAP
 
 ROOT = Path(__file__).resolve().parents[2]
 # With the shipped weights the answers must reach this mean top-down IoU on the ground-truth
-# questions of a held-out 200-frame tour (test split, seed 1001) served over HTTP; measured
-# 0.311 (17 questions) for the weights of docs/models.md (session 25's: session 24's with the
-# class weights calibrate fitted; session 24's, the answers reading the decoder's map blended
-# with the class evidence: 0.313; session 23's, with the
-# encoder's test-time mirroring: 0.320; session 22's: 0.321; session 20's: 0.353; session 19's:
-# 0.390; session 17's: 0.359; session 13's: 0.313; the ones before: 0.241, 0.236, 0.234, 0.242,
-# 0.220, 0.100; this one tour is a small sample).
+# questions of a held-out 200-frame tour (test split, seed 1001) served over HTTP; the shipped
+# weights measured 0.311 over its 17 questions (one tour: a small sample, so a wide margin).
 MIN_MEAN_IOU = 0.28
 
 
