@@ -390,7 +390,8 @@ def format_table(result: dict[str, Any]) -> str:
     w = max(len(m) for m in result["methods"]) + 2
     head = f"{'':{w}}{'top-down':^42}{'egocentric':^42}"
     sub = f"{'method':{w}}" + "".join(f"{k:>14}" for k in keys) * 2 + f"{'s':>8}"
-    lines = [f"{result['houses']} houses, {result['questions']} questions", head, sub]
+    shorts = f"{result['short_tours']} short tours, " if "short_tours" in result else ""
+    lines = [f"{result['houses']} houses, {shorts}{result['questions']} questions", head, sub]
     for name, r in result["methods"].items():
         if "skipped" in r:
             lines.append(f"{name:{w}}skipped: {r['skipped']}")

@@ -29,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     choices=("LangOnly", "EgoSemSeg", "SMNetDecoder", "EgoBuffer-Avg",
                              "EgoBuffer-GRU", "EgoBuffer-Attn", "Ours",
                              "Ours+temporal"))  # fmt: skip
+    ev.add_argument("--short", type=int, default=None, metavar="N",
+                    help="score the paper's short tours instead: up to N 20-step windows "
+                    "(250x250-cell maps) with questions cut from each tour")  # fmt: skip
     ev.add_argument("--cache", default=None, help="keep / reuse the tours here (default: temp)")
     ev.add_argument("--json", default=None, help="also write the result here")
     ev.add_argument(
@@ -80,6 +83,9 @@ def run(args: argparse.Namespace) -> int:
         if t is not None and not 0.0 < t < 1.0:
             sys.stderr.write(f"emqa: error: {flag} is a probability in (0, 1), not {t}\n")
             return 2
+    if args.short is not None and args.short < 1:
+        sys.stderr.write(f"emqa: error: --short must be at least 1, not {args.short}\n")
+        return 2
     world = with_content(args, world_config(args))
     weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS_DIR
     progress = Progresses()
@@ -87,12 +93,18 @@ def run(args: argparse.Namespace) -> int:
         cache = Path(args.cache) if args.cache else Path(tmp)
         tours = tour_files(args.split, args.houses, args.seed_base, cache, args.max_frames,
                            world=world, progress=progress)  # fmt: skip
+        if args.short is not None:
+            from lab.short import short_tour_files
+
+            tours = short_tour_files(tours, cache / "short", args.short)
         result = evaluate(tours, None if args.random_init else weights,
                           random_init=args.random_init, methods=args.methods,
                           config=EvalConfig(pose_noise=str(PoseNoise.parse(args.pose_noise)),
                                             fast=args.fast, threshold=args.threshold,
                                             egocentric_threshold=args.egocentric_threshold),
                           progress=progress)  # fmt: skip
+    if args.short is not None:
+        result["short_tours"], result["houses"] = result["houses"], args.houses
     result["args"] = {k: v for k, v in vars(args).items() if k not in ("func", "source")}
     print(format_table(result))
     if args.json:

@@ -210,6 +210,37 @@ def test_evaluate_reports_every_method_with_fractions(tiny_result) -> None:
         assert f"{c} ({b['n']})" in table
 
 
+def test_short_tours_are_windows_of_the_tour_with_their_own_questions(tiny_tour, tmp_path):
+    """test that each short tour file holds 20 consecutive frames of the tour unchanged, a
+    250x250 crop of its maps, the cells its frames observe and questions with steps inside the
+    window; that cutting again reuses the files; and that evaluate scores every question."""
+    from lab.short import short_tour_files
+
+    paths = short_tour_files([tiny_tour], tmp_path / "short", per_tour=3)
+    assert 1 <= len(paths) <= 3
+    full = list(read_frames(tiny_tour))
+    gt_full = read_ground_truth(tiny_tour)
+    for p in paths:
+        start = int(p.stem.rsplit("-", 1)[1])
+        frames, gt = list(read_frames(p)), read_ground_truth(p)
+        assert [f.index for f in frames] == list(range(20))
+        for f, g in zip(frames, full[start : start + 20], strict=True):
+            assert np.array_equal(f.rgb, g.rgb) and np.array_equal(f.depth_m, g.depth_m)
+            assert np.allclose(f.c2w, g.c2w, atol=1e-9)  # a pose as stored: to its rounding
+        assert gt.semantic_map.shape == gt.instance_map.shape == gt.observed_map.shape == (250, 250)
+        assert gt.questions and gt.observed_map.any()
+        assert set(np.unique(gt.instance_map)) <= set(np.unique(gt_full.instance_map))
+        for q in gt.questions:
+            assert all(0 <= a <= b < 20 for runs in q["seen"].values() for a, b in runs)
+    mtimes = [p.stat().st_mtime_ns for p in paths]
+    assert short_tour_files([tiny_tour], tmp_path / "short", per_tour=3) == paths
+    assert [p.stat().st_mtime_ns for p in paths] == mtimes
+    r = evaluate(paths, random_init=True, sizes=TINY_SIZES, methods=["Ours+temporal"])
+    assert r["questions"] == sum(len(read_ground_truth(p).questions) for p in paths)
+    with pytest.raises(ValueError, match="at least 1"):
+        short_tour_files([tiny_tour], tmp_path / "short", per_tour=0)
+
+
 def test_paired_differences_by_hand() -> None:
     """test that the paired comparison is the mean and s.e. of per-question differences, by
     type, with wins and losses counted."""
