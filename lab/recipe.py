@@ -252,20 +252,42 @@ def world_config(world: dict[str, Any], where: str = "recipe") -> Any:
     return _build(WorldConfig, world, f"{where}.world")
 
 
+DATA_MANIFEST = "recipe-data.json"  # under WORK/data: what its tours are
+
+
 def _write_data(
     recipe: Recipe, work: Path, say: Callable[[str], None], workers: int | None = None
 ) -> Path:
+    """Write the recipe's tours under ``work/data``. ``WORK/data/recipe-data.json`` lists them
+    (split, seed, frames, a hash of the world): a folder holding another recipe's tours, or
+    tours without that list, is refused rather than trained on."""
     from lab._tours import TourJob, write_tours
 
     root = work / "data"
     jobs = []
     for spec in recipe.data:
-        out = root / spec.split
-        out.mkdir(parents=True, exist_ok=True)
         cfg = world_config(spec.world)
-        jobs += [TourJob(seed, out / f"{spec.split}-{seed:05d}.mcap", spec.split, cfg,
-                         spec.max_frames)
+        jobs += [TourJob(seed, root / spec.split / f"{spec.split}-{seed:05d}.mcap", spec.split,
+                         cfg, spec.max_frames)
                  for seed in range(spec.seed_base, spec.seed_base + spec.houses)]  # fmt: skip
+    manifest = {"tours": [{"path": f"{j.split}/{j.path.name}", "split": j.split, "seed": j.seed,
+                           "max_frames": j.max_frames,
+                           "world": hashlib.blake2b(repr(j.world).encode(),
+                                                    digest_size=8).hexdigest()}
+                          for j in jobs]}  # fmt: skip
+    listed = root / DATA_MANIFEST
+    if listed.is_file():
+        if json.loads(listed.read_text()) != manifest:
+            raise RecipeError(f"{root} holds another recipe's tours ({listed} differs from this "
+                              "recipe's data); choose another --work")  # fmt: skip
+    elif any(root.glob("*/*.mcap")):
+        raise RecipeError(f"{root} holds tours no recipe listed (no {DATA_MANIFEST}); choose "
+                          "another --work")  # fmt: skip
+    else:
+        root.mkdir(parents=True, exist_ok=True)
+        listed.write_text(json.dumps(manifest, indent=1) + "\n")
+    for spec in recipe.data:
+        (root / spec.split).mkdir(parents=True, exist_ok=True)
     write_tours(jobs, workers, lambda m: say(f"data: {m}"))
     return root
 

@@ -65,6 +65,23 @@ def test_a_file_that_is_not_a_recipe_is_refused(tmp_path) -> None:
         load_recipe(tmp_path / "r.json")
 
 
+def test_a_work_folder_holding_other_tours_is_refused_before_anything_runs(tmp_path) -> None:
+    """test that tours listed for another recipe's data, or tours no recipe listed, are refused
+    by name (a recipe must not train on tours it did not ask for), with nothing written."""
+    recipe = load_recipe(_write(tmp_path, _tiny()))
+    work = tmp_path / "work"
+    (work / "data").mkdir(parents=True)
+    (work / "data" / "recipe-data.json").write_text('{"tours": []}')
+    with pytest.raises(RecipeError, match="another recipe's tours"):
+        run_recipe(recipe, tmp_path / "w", work, lambda m: None)
+    (work / "data" / "recipe-data.json").unlink()
+    (work / "data" / "train").mkdir()
+    (work / "data" / "train" / "train-00003.mcap").write_bytes(b"")
+    with pytest.raises(RecipeError, match="no recipe listed"):
+        run_recipe(recipe, tmp_path / "w", work, lambda m: None)
+    assert sorted(p.name for p in (work / "data").rglob("*")) == ["train", "train-00003.mcap"]
+
+
 @pytest.mark.slow
 def test_the_recipe_writes_its_tours_trains_every_stage_and_records_itself(tmp_path) -> None:
     """test that a recipe of the 30 categories writes its tours, trains its stages into
