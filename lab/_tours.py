@@ -1,6 +1,6 @@
 """Tours written side by side: one process a tour, each written whole or not at all.
 
-Rendering a tour is one core's work (about 9 frames/s for a 640x480 Kinect-modelled tour on a
+Rendering a tour is one core's work (about 9 frames/s for a 320x240 Kinect-modelled tour on a
 2-core AVX2 CPU), so a recipe's or an evaluation's tours go in parallel, ``workers`` at a time
 (default: every core)."""
 
