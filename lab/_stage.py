@@ -1,13 +1,16 @@
-"""What the training stages share: a resumable time budget (`_Stage`), checkpoints that grow
+"""What the training stages share: a resumable budget (`_Stage`, in minutes or in steps,
+`Budget`), checkpoints that grow
 into larger modules (`_grow_into`), the stream of loaded houses (`_houses`), the autocast
 they train under, and the window sizes.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,14 +28,43 @@ QA_LONG_WINDOWS = ((100, 320), (200, 400), (400, 512))
 HEIGHT_GATE_M = 0.05
 
 
-class _Stage:
-    """Time budget, resumable state and a log for one stage."""
+@dataclass(frozen=True)
+class Budget:
+    """How long a stage trains: wall-clock ``minutes`` (what it learns depends on the machine:
+    a step costs three times as long in fp32 on AVX2 as in AMX bf16) or optimiser ``steps``
+    (the same on every machine). Exactly one is set."""
 
-    def __init__(self, name: str, out: Path, minutes: float, say: Callable[[str], None]) -> None:
+    minutes: float | None = None
+    steps: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.minutes is None) == (self.steps is None):
+            raise ValueError("a budget is minutes or steps, exactly one of them")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ValueError(f"a budget's minutes must be positive, not {self.minutes}")
+        if self.steps is not None and (isinstance(self.steps, bool) or self.steps < 1):
+            raise ValueError(f"a budget's steps must be at least 1, not {self.steps}")
+
+    @staticmethod
+    def of(value: float | Budget) -> Budget:
+        """``value`` as a budget: a number is minutes."""
+        return value if isinstance(value, Budget) else Budget(minutes=float(value))
+
+    def __str__(self) -> str:
+        return f"{self.steps} steps" if self.steps is not None else f"{self.minutes:g} min"
+
+
+class _Stage:
+    """Budget (`Budget`), resumable state and a log for one stage."""
+
+    def __init__(
+        self, name: str, out: Path, budget: float | Budget, say: Callable[[str], None]
+    ) -> None:
         self.name, self.out, self.say = name, out, say
         self.state_path = out / ".train" / f"{name}.pt"
         self.state_path.parent.mkdir(parents=True, exist_ok=True)
-        self.budget_s = minutes * 60.0
+        self.budget = Budget.of(budget)
+        self.budget_s = math.inf if self.budget.minutes is None else self.budget.minutes * 60.0
         self.prev_s = 0.0
         self.step = 0
         self.t0 = time.perf_counter()
@@ -43,7 +75,24 @@ class _Stage:
         return self.prev_s + time.perf_counter() - self.t0
 
     def done(self) -> bool:
+        if self.budget.steps is not None:
+            return self.step >= self.budget.steps
         return self.elapsed_s >= self.budget_s
+
+    @property
+    def fraction(self) -> float:
+        """How much of the budget is spent, in [0, 1] (schedules decay over it)."""
+        if self.budget.steps is not None:
+            return min(self.step / self.budget.steps, 1.0)
+        return min(self.elapsed_s / self.budget_s, 1.0)
+
+    def past(self, minutes: float, of_minutes: float) -> bool:
+        """Whether a phase that starts at minute ``minutes`` of a stage's default
+        ``of_minutes`` has begun: at that minute of a minutes budget, at that share of a steps
+        budget."""
+        if self.budget.steps is not None:
+            return self.step >= self.budget.steps * minutes / of_minutes
+        return self.elapsed_s >= minutes * 60.0
 
     def uncount(self, seconds: float) -> None:
         """Leave ``seconds`` (spent building memories, not training) out of the budget."""
@@ -81,8 +130,10 @@ class _Stage:
         self.step += 1
         if self.step % every == 0:
             recent = " ".join(f"{n} {np.mean(v[-every:]):.3f}" for n, v in losses.items() if v)
-            self.say(f"{self.name} step {self.step} {recent} "
-                     f"{self.elapsed_s / 60:.1f}/{self.budget_s / 60:.1f} min")  # fmt: skip
+            spent = (f"{self.step}/{self.budget.steps} steps, {self.elapsed_s / 60:.1f} min"
+                     if self.budget.steps is not None
+                     else f"{self.elapsed_s / 60:.1f}/{self.budget_s / 60:.1f} min")  # fmt: skip
+            self.say(f"{self.name} step {self.step} {recent} {spent}")
         self.maybe_save(modules)
         return self.done()
 

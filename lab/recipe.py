@@ -23,7 +23,7 @@ block's ``world.categories`` sets the models' classes)::
         {"stage": "encoder", "minutes": 60, "recolour": 0.5, "height": true},
         {"stage": "memory", "minutes": 47}, {"stage": "qa", "minutes": 80},
         {"stage": "egobuffer", "minutes": 15}
-      ],
+      ],                  # a stage's budget: "minutes" (wall clock) or "steps" (any machine)
       "pose_noise": "none", "feat_upsample": 4,
       "calibrate": {"split": "val", "houses": 12, "seed_base": 500, "max_frames": 800}
     }
@@ -44,6 +44,8 @@ import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from lab._stage import Budget
 
 __all__ = ["Recipe", "RecipeError", "load_recipe", "run_recipe"]
 
@@ -78,7 +80,7 @@ class DataSpec:
 @dataclasses.dataclass(frozen=True)
 class StageSpec:
     stage: str
-    minutes: float
+    budget: Budget  # minutes (machine-dependent) or steps
     options: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
@@ -178,12 +180,22 @@ def load_recipe(path: str | Path) -> Recipe:
         if not isinstance(s, dict) or s.get("stage") not in _STAGE_OPTIONS:
             raise RecipeError(f"{where}.stage must be one of {sorted(_STAGE_OPTIONS)}, "
                               f"not {s.get('stage') if isinstance(s, dict) else s!r}")  # fmt: skip
-        s = _keys(where, s, {"stage"} | _STAGE_OPTIONS[s["stage"]], {"stage", "minutes"})
-        minutes = s["minutes"]
-        if not isinstance(minutes, int | float) or isinstance(minutes, bool) or minutes <= 0:
-            raise RecipeError(f"{where}.minutes must be a positive number, not {minutes!r}")
-        opts = {k: v for k, v in s.items() if k not in ("stage", "minutes")}
-        stages.append(StageSpec(s["stage"], float(minutes), opts))
+        s = _keys(where, s, {"stage", "steps"} | _STAGE_OPTIONS[s["stage"]], {"stage"})
+        if ("minutes" in s) == ("steps" in s):
+            raise RecipeError(f"{where} needs a budget: minutes or steps, exactly one")
+        if "minutes" in s:
+            minutes = s["minutes"]
+            if not isinstance(minutes, int | float) or isinstance(minutes, bool) or minutes <= 0:
+                raise RecipeError(f"{where}.minutes must be a positive number, not {minutes!r}")
+            budget = Budget(minutes=float(minutes))
+        else:
+            steps = s["steps"]
+            if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+                raise RecipeError(f"{where}.steps must be a whole number of at least 1, "
+                                  f"not {steps!r}")  # fmt: skip
+            budget = Budget(steps=steps)
+        opts = {k: v for k, v in s.items() if k not in ("stage", "minutes", "steps")}
+        stages.append(StageSpec(s["stage"], budget, opts))
     cal = None
     if "calibrate" in top:
         c = _keys("recipe.calibrate", top["calibrate"],
@@ -322,7 +334,7 @@ def run_recipe(
     kwargs: dict[str, Any] = {"num_classes": recipe.num_classes}
     if device != "cpu":
         kwargs["device"] = device
-    record = train(data, out, stage_names, {s.stage: s.minutes for s in recipe.stages}, say,
+    record = train(data, out, stage_names, {s.stage: s.budget for s in recipe.stages}, say,
                    restart=restart, pose_noise=recipe.pose_noise,
                    encoder_recolour=float(enc.get("recolour", 0.0)),
                    encoder_height=bool(enc.get("height", False)),

@@ -39,6 +39,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from lab._stage import Budget
 from lab.train_egobuffer import train_egobuffer
 from lab.train_encoder import train_encoder
 from lab.train_memory import train_context, train_height, train_memory
@@ -74,7 +75,7 @@ def train(
     data: str | Path,
     out: str | Path,
     stages: list[str],
-    minutes: dict[str, float],
+    minutes: dict[str, float | Budget],
     say: Callable[[str], None] = log.info,
     restart: bool = False,
     pose_noise: str = "none",

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lab._stage import CROP, _houses, _Stage
+from lab._stage import CROP, Budget, _houses, _Stage
 from lab.data import HouseData
 from lab.train_memory import _short_tours, _window_inputs
 from lab.train_qa import _optimise_heads
@@ -62,7 +62,7 @@ def _egobuffer_targets(house: HouseData, t: ShortTour) -> torch.Tensor:
 def train_egobuffer(
     data: Path,
     out: Path,
-    minutes: float,
+    minutes: float | Budget,
     say: Callable[[str], None],
     lr: float = 2e-4,
     weight_decay: float = 4e-4,
@@ -110,6 +110,7 @@ def train_egobuffer(
         qenc.eval().save_checkpoint(d / "question.safetensors")
     return {
         "steps": st.step,
+        "budget": str(st.budget),
         "minutes": round(st.elapsed_s / 60, 1),
         "final_loss": {n: float(np.mean(v[-20:])) if v else None for n, v in losses.items()},
     }

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lab._stage import _autocast, _houses, _Stage
+from lab._stage import Budget, _autocast, _houses, _Stage
 from lab.data import HouseData, load_house, tour_files
 from models.encoder import EncoderConfig, RGBDEncoder
 from storage.conventions import PAPER_NUM_CLASSES
@@ -85,7 +85,7 @@ def recolour_categories(
 def train_encoder(
     data: Path,
     out: Path,
-    minutes: float,
+    minutes: float | Budget,
     say: Callable[[str], None],
     batch: int = 16,
     lr: float = 2e-3,
@@ -121,7 +121,10 @@ def train_encoder(
         # 240x320 frames run at 120x160 with the whole view as context; features at stride 2
         # of that, enlarged bilinearly to 120x160 for the projection
         cfg = EncoderConfig(
-            input_scale=input_scale, out_stride=2, feat_upsample=2, height_input=height_input,
+            input_scale=input_scale,
+            out_stride=2,
+            feat_upsample=2,
+            height_input=height_input,
             num_classes=num_classes,
         )
         model = RGBDEncoder(cfg).train()
@@ -157,7 +160,7 @@ def train_encoder(
                 rgb, depth, labels = rgb.flip(-1), depth.flip(-1), labels.flip(-1)
             rgb = recolour_categories(rgb, labels, rng, recolour)
             rgb = (rgb * float(rng.uniform(0.7, 1.3)) + float(rng.uniform(-0.08, 0.08))).clamp(0, 1)
-            frac = min(st.elapsed_s / st.budget_s, 1.0)  # cosine decay over the budget
+            frac = st.fraction  # cosine decay over the budget
             for g in opt.param_groups:
                 g["lr"] = lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
             rgb, depth, labels = rgb.to(device), depth.to(device), labels.to(device)
@@ -181,6 +184,7 @@ def train_encoder(
     say(f"encoder done: {quality}")
     return {
         "steps": st.step,
+        "budget": str(st.budget),
         "minutes": round(st.elapsed_s / 60, 1),
         "val": quality,
         "final_loss": float(np.mean(losses[-50:])) if losses else None,

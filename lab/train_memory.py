@@ -18,6 +18,7 @@ from lab._stage import (
     HEIGHT_GATE_M,
     QA_LONG_WINDOWS,
     SHORT_LEN,
+    Budget,
     _autocast,
     _grow_into,
     _houses,
@@ -35,6 +36,7 @@ from sim.short_tours import ShortTour, cut_short_tours
 
 # the memory stage's second phase: the GRU frozen, its decoder on short tours and those windows
 MEMORY_DECODER_FROM_MINUTES = 20.0
+MEMORY_MINUTES = 47.0  # the stage's default budget: with a steps budget, the phase starts at 20/47
 # the memory decoder's context branch (`MemoryConfig.context_widths`) and the windows its stage
 # trains on besides the short tours and QA_LONG_WINDOWS: (steps, crop cells)
 CONTEXT_WIDTHS = (32, 64, 96)
@@ -113,7 +115,7 @@ def _decoder_samples(
 def train_memory(
     data: Path,
     out: Path,
-    minutes: float,
+    minutes: float | Budget,
     say: Callable[[str], None],
     lr: float = 1e-3,
     seed: int = 1,
@@ -130,8 +132,12 @@ def train_memory(
     rng = np.random.default_rng(seed)
     encoder = RGBDEncoder.from_checkpoint(out / "encoder.safetensors").eval()
     # a 5x5 first decoder layer (SMNet: 7x7) halves the decoder's cost on this CPU
-    mcfg = MemoryConfig(feat_dim=encoder.config.feat_dim, first_kernel=5, batch_norm=False,
-                        num_classes=encoder.config.num_classes)  # the encoder's categories
+    mcfg = MemoryConfig(
+        feat_dim=encoder.config.feat_dim,
+        first_kernel=5,
+        batch_norm=False,
+        num_classes=encoder.config.num_classes,
+    )  # the encoder's categories
     model = SceneMemoryModel(mcfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     mods = {"model": model, "opt": opt}
@@ -139,8 +145,11 @@ def train_memory(
     pcfg = PipelineConfig(height_gate_m=HEIGHT_GATE_M)
     houses = _houses(data / "train", rng, every=1, observed=False, pose_noise=pose_noise)
     losses: list[float] = []
-    decoder_from_s = None if decoder_from_minutes is None else decoder_from_minutes * 60
-    while not st.done() and (decoder_from_s is None or st.elapsed_s < decoder_from_s):
+
+    def decoder_phase() -> bool:
+        return decoder_from_minutes is not None and st.past(decoder_from_minutes, MEMORY_MINUTES)
+
+    while not st.done() and not decoder_phase():
         house = next(houses)
         for t in _short_tours(house, rng, 10):
             feats, depth, c2w, sem = _window_inputs(house, t, encoder)
@@ -153,9 +162,7 @@ def train_memory(
             loss.backward()
             opt.step()
             losses.append(loss.item())
-            if st.tick(mods, {"loss": losses}, 20) or (
-                decoder_from_s is not None and st.elapsed_s >= decoder_from_s
-            ):
+            if st.tick(mods, {"loss": losses}, 20) or decoder_phase():
                 break
     decoder_steps = 0
     if not st.done():  # the decoder phase
@@ -170,6 +177,7 @@ def train_memory(
     quality = _finish_memory(st, mods, val, encoder, pcfg)
     return {
         "steps": st.step,
+        "budget": str(st.budget),
         "minutes": round(st.elapsed_s / 60, 1),
         "decoder_steps": decoder_steps,
         "decoder_from_minutes": decoder_from_minutes,
@@ -240,7 +248,7 @@ def _finish_memory(
 
 
 def train_context(
-    data: Path, out: Path, minutes: float, say: Callable[[str], None], **kw
+    data: Path, out: Path, minutes: float | Budget, say: Callable[[str], None], **kw
 ) -> dict:  # fmt: skip
     """The memory decoder with its context branch (`CONTEXT_WIDTHS`, the branch at a 1e-3
     learning rate), trained as `_grow_decoder` says."""
@@ -249,7 +257,7 @@ def train_context(
 
 
 def train_height(
-    data: Path, out: Path, minutes: float, say: Callable[[str], None], **kw
+    data: Path, out: Path, minutes: float | Budget, say: Callable[[str], None], **kw
 ) -> dict:  # fmt: skip
     """The memory decoder with the height input (`MemoryConfig.height_input`: each cell's
     highest point above the floor as one more input channel, its weights zero at first),
@@ -263,7 +271,7 @@ def _grow_decoder(
     changes: dict,
     data: Path,
     out: Path,
-    minutes: float,
+    minutes: float | Budget,
     say: Callable[[str], None],
     lr: float = 3e-4,
     context_lr: float = 3e-4,
@@ -305,6 +313,7 @@ def _grow_decoder(
     quality = _finish_memory(st, mods, val, encoder, pcfg)
     return {
         "steps": st.step,
+        "budget": str(st.budget),
         "steps_this_run": steps,
         "minutes": round(st.elapsed_s / 60, 1),
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()},

@@ -13,7 +13,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lab._stage import CROP, HEIGHT_GATE_M, QA_LONG_WINDOWS, SHORT_LEN, _autocast, _Stage
+from lab._stage import (
+    CROP,
+    HEIGHT_GATE_M,
+    QA_LONG_WINDOWS,
+    SHORT_LEN,
+    Budget,
+    _autocast,
+    _Stage,
+)
 from lab.data import HouseData, load_house, tour_files
 from lab.metrics import mask_scores
 from lab.train_memory import _build_memory, _short_tours, _window_inputs
@@ -31,6 +39,7 @@ from models.question import QuestionEncoder, question_category_ids
 # answer thresholds tried on the val short tours; the best one ships with each head
 CALIBRATION_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 QA_LONG_FROM_MINUTES = 25.0
+QA_MINUTES = 80.0  # the stage's default budget: with a steps budget, the phase starts at 25/80
 # the decoder-prior heads' blend weights (`LingUNetConfig.decoder_prior`) learn this much faster
 MIX_LR_FACTOR = 50.0
 # the instance timing passes over instances the head doubts (`PipelineConfig.instance_min_mass`,
@@ -145,7 +154,7 @@ def _head_logits(
 def train_qa(
     data: Path,
     out: Path,
-    minutes: float,
+    minutes: float | Budget,
     say: Callable[[str], None],
     lr: float = 2e-4,
     weight_decay: float = 4e-4,
@@ -206,11 +215,11 @@ def train_qa(
     st.resume(mods)
     losses: dict[str, list[float]] = {n: [] for n in heads}
     long_steps = 0
-    long_from_s = None if long_from_minutes is None or not long_cache else long_from_minutes * 60
+    long_from = None if not long_cache else long_from_minutes
     while not st.done():
         for k in rng.permutation(len(cache)):
             mem, temporal, sem, texts, targets = cache[k]
-            if (long_from_s is not None and st.elapsed_s >= long_from_s
+            if (long_from is not None and st.past(long_from, QA_MINUTES)
                     and rng.random() < long_share):  # fmt: skip
                 mem, temporal, sem, texts, targets = long_cache[int(rng.integers(len(long_cache)))]
                 long_steps += 1
@@ -270,6 +279,7 @@ def train_qa(
         heads[name][1].save_checkpoint(d / "question.safetensors")
     return {
         "steps": st.step,
+        "budget": str(st.budget),
         "minutes": round(st.elapsed_s / 60, 1),
         "short_tours": len(cache),
         "long_windows": len(long_cache),

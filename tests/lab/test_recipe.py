@@ -32,6 +32,9 @@ def _tiny() -> dict:
     [
         ({"stages": [{"stage": "decoder", "minutes": 1}]}, "recipe.stages[0].stage"),
         ({"stages": [{"stage": "qa", "minutes": 0}]}, "recipe.stages[0].minutes"),
+        ({"stages": [{"stage": "qa", "steps": 2.5}]}, "recipe.stages[0].steps"),
+        ({"stages": [{"stage": "qa"}]}, "minutes or steps, exactly one"),
+        ({"stages": [{"stage": "qa", "minutes": 1, "steps": 10}]}, "minutes or steps"),
         ({"stages": [{"stage": "qa", "minutes": 1, "recolour": 0.5}]}, "unknown keys"),
         ({"data": [{"split": "val", "houses": 1}]}, "no train block"),
         ({"data": [{"split": "train", "houses": 0}]}, "recipe.data[0].houses"),
@@ -63,6 +66,29 @@ def test_a_file_that_is_not_a_recipe_is_refused(tmp_path) -> None:
     (tmp_path / "r.json").write_text("{stages:")
     with pytest.raises(RecipeError, match="not JSON"):
         load_recipe(tmp_path / "r.json")
+
+
+def test_a_steps_budget_ends_phases_and_schedules_at_its_share_of_the_steps(tmp_path) -> None:
+    """test that a stage with a steps budget is done after exactly that many steps whatever
+    the time, that its schedule fraction counts steps, that a phase placed at minute m of a
+    stage's default budget M starts at m / M of the steps, and that a recipe's steps reach the
+    stages as that budget."""
+    from lab._stage import Budget, _Stage
+
+    st = _Stage("t", tmp_path, Budget(steps=10), lambda m: None)
+    seen = []
+    while not st.tick({}, {}, 5):
+        seen.append((st.step, st.fraction, st.past(20.0, 47.0)))
+    assert st.step == 10 and st.done() and st.fraction == 1.0
+    assert [s for s, _, _ in seen] == list(range(1, 10))
+    assert [p for _, _, p in seen] == [s >= 10 * 20 / 47 for s in range(1, 10)]
+    assert seen[3][1] == pytest.approx(0.4)
+    minutes = _Stage("m", tmp_path, 5.0, lambda m: None)
+    assert not minutes.done() and not minutes.past(20.0, 47.0) and minutes.budget == Budget(5.0)
+    with pytest.raises(ValueError, match="exactly one"):
+        Budget(minutes=1.0, steps=3)
+    recipe = load_recipe(_write(tmp_path, {**_tiny(), "stages": [{"stage": "qa", "steps": 7}]}))
+    assert recipe.stages[0].budget == Budget(steps=7) and str(recipe.stages[0].budget) == "7 steps"
 
 
 def test_a_work_folder_holding_other_tours_is_refused_before_anything_runs(tmp_path) -> None:
