@@ -6,6 +6,7 @@ Rendering a tour is one core's work (about 9 frames/s for a 320x240 Kinect-model
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -56,7 +57,9 @@ def write_tours(
                 say(f"tour {job.split} {job.seed} ({k + 1}/{len(todo)})")
             _write(job)
         return
-    with ProcessPoolExecutor(n) as pool:
+    # spawned, not forked: a fork of a process that has run torch's threads or the renderer's EGL
+    # context can hang in the child
+    with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_write, job): job for job in todo}
         for k, done in enumerate(as_completed(futures)):
             job = futures[done]
