@@ -1,7 +1,6 @@
-"""What the training stages share: a resumable budget (`_Stage`, in minutes or in steps,
-`Budget`), checkpoints that grow
-into larger modules (`_grow_into`), the stream of loaded houses (`_houses`), the autocast
-they train under, and the window sizes.
+"""What the training stages share: a resumable budget in minutes or in steps (`_Stage`,
+`Budget`), checkpoints that grow into larger modules (`_grow_into`), the stream of loaded houses
+(`_houses`), the autocast they train under, and the window sizes.
 """
 
 from __future__ import annotations
