@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TourJob", "write_tours"]
+__all__ = ["TourJob", "write_tour_file", "write_tours"]
 
 
 @dataclass(frozen=True)
@@ -28,12 +28,14 @@ class TourJob:
     max_frames: int | None
 
 
-def _write(job: TourJob) -> Path:
+def write_tour_file(job: TourJob, progress: Callable[[int, int], None] | None = None) -> Path:
+    """Write one job's tour to ``job.path``, whole or not at all (through ``.mcap.tmp``);
+    ``progress(done, total)`` after each frame."""
     from sim.world import write_tour
 
     tmp = job.path.with_suffix(".mcap.tmp")
     try:
-        write_tour(job.seed, tmp, job.split, job.world, job.max_frames)
+        write_tour(job.seed, tmp, job.split, job.world, job.max_frames, progress)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -55,12 +57,12 @@ def write_tours(
         for k, job in enumerate(todo):
             if say:
                 say(f"tour {job.split} {job.seed} ({k + 1}/{len(todo)})")
-            _write(job)
+            write_tour_file(job)
         return
     # spawned, not forked: a fork of a process that has run torch's threads or the renderer's EGL
     # context can hang in the child
     with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_write, job): job for job in todo}
+        futures = {pool.submit(write_tour_file, job): job for job in todo}
         for k, done in enumerate(as_completed(futures)):
             job = futures[done]
             done.result()  # a failed tour stops the whole: its error, not a missing file later

@@ -247,7 +247,7 @@ def tour_files(
     tours at once (`lab._tours`), without ``progress``."""
     import hashlib
 
-    from sim.world import WorldConfig, write_tour  # the renderer only when tours are written
+    from sim.world import WorldConfig
 
     world = world or WorldConfig()
     tag = ""
@@ -257,24 +257,16 @@ def tour_files(
     cache.mkdir(parents=True, exist_ok=True)
     paths = [cache / f"{split}-{seed_base + k:05d}-{max_frames if max_frames else 'all'}{tag}.mcap"
              for k in range(houses)]  # fmt: skip
-    if workers is not None and workers > 1:
-        from lab._tours import TourJob, write_tours
+    from lab._tours import TourJob, write_tour_file, write_tours
 
-        write_tours([TourJob(seed_base + k, p, split, world, max_frames)
-                     for k, p in enumerate(paths)], workers, log.info)  # fmt: skip
+    jobs = [TourJob(seed_base + k, p, split, world, max_frames) for k, p in enumerate(paths)]
+    if workers is not None and workers > 1:
+        write_tours(jobs, workers, log.info)
         return paths
-    for k, path in enumerate(paths):
-        seed = seed_base + k
-        if not path.is_file():
-            log.info("writing %s", path)
-            tmp = path.with_suffix(".mcap.tmp")
-            report = _TourProgress(progress, f"{split} {seed} tour")
-            try:
-                write_tour(seed, tmp, split, world, max_frames, report)
-            except BaseException:
-                tmp.unlink(missing_ok=True)
-                raise
-            tmp.rename(path)
+    for job in jobs:
+        if not job.path.is_file():
+            log.info("writing %s", job.path)
+            write_tour_file(job, _TourProgress(progress, f"{split} {job.seed} tour"))
     return paths
 
 
